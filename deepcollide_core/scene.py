@@ -1,0 +1,237 @@
+"""Scenes: fixed-base robot arms and static obstacles, and the paper's seeded generator.
+
+A scene is plain data (pydantic, JSON round trip) with a stable content-hash id. The
+generator reproduces the authors' `_GenerateEnvironment` random stream draw for draw
+(reference: method.md §A.2–A.5), so `generate_scene(GenerateSpec(seed=s))` is their
+environment `s`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from pathlib import Path
+from typing import Annotated, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, Strict, field_validator
+
+from deepcollide_core.errors import InvalidInput
+
+FiniteFloat = Annotated[float, Strict(), Field(allow_inf_nan=False)]
+Vec3 = tuple[FiniteFloat, FiniteFloat, FiniteFloat]
+Quaternion = tuple[FiniteFloat, FiniteFloat, FiniteFloat, FiniteFloat]
+"""Quaternions are `[x, y, z, w]`, PyBullet's order."""
+
+DEFAULT_URDF = "kuka_iiwa/model.urdf"
+MAX_ROBOTS = 6
+MAX_OBSTACLES = 200
+IDENTITY: Quaternion = (0.0, 0.0, 0.0, 1.0)
+
+
+class StrictModel(BaseModel):
+    """Base for every request-facing model: unknown fields are an error, not ignored."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+def _check_quaternion(q: Quaternion) -> Quaternion:
+    norm = math.sqrt(sum(c * c for c in q))
+    if not 0.5 < norm < 2.0:
+        raise ValueError(f"quaternion [x, y, z, w] must be close to unit length, got norm {norm:.3g}")
+    return tuple(c / norm for c in q)  # type: ignore[return-value]
+
+
+class Robot(StrictModel):
+    """A fixed-base arm loaded from a URDF relative to `pybullet_data`."""
+
+    urdf: Annotated[str, Field(min_length=1, max_length=200)] = DEFAULT_URDF
+    base_position: Vec3 = (0.0, 0.0, 0.0)
+    base_orientation: Quaternion = IDENTITY
+
+    _unit = field_validator("base_orientation")(_check_quaternion)
+
+    @field_validator("urdf")
+    @classmethod
+    def _safe_urdf(cls, value: str) -> str:
+        resolve_urdf(value)
+        return value
+
+
+class BoxObstacle(StrictModel):
+    shape: Literal["box"] = "box"
+    half_extents: tuple[
+        Annotated[FiniteFloat, Field(gt=0, le=10)],
+        Annotated[FiniteFloat, Field(gt=0, le=10)],
+        Annotated[FiniteFloat, Field(gt=0, le=10)],
+    ]
+    position: Vec3
+    orientation: Quaternion = IDENTITY
+
+    _unit = field_validator("orientation")(_check_quaternion)
+
+    @property
+    def size(self) -> float:
+        """Edge length of the smallest edge (the cube's edge in the paper's scenes), metres."""
+        return 2.0 * min(self.half_extents)
+
+
+class SphereObstacle(StrictModel):
+    shape: Literal["sphere"] = "sphere"
+    radius: Annotated[FiniteFloat, Field(gt=0, le=10)]
+    position: Vec3
+    orientation: Quaternion = IDENTITY
+
+    _unit = field_validator("orientation")(_check_quaternion)
+
+    @property
+    def size(self) -> float:
+        """Diameter, metres."""
+        return 2.0 * self.radius
+
+
+Obstacle = Annotated[BoxObstacle | SphereObstacle, Field(discriminator="shape")]
+
+
+class Scene(StrictModel):
+    """Robots (robot-major joint order everywhere) and static obstacles."""
+
+    robots: Annotated[list[Robot], Field(min_length=1, max_length=MAX_ROBOTS)]
+    obstacles: Annotated[list[Obstacle], Field(max_length=MAX_OBSTACLES)] = []
+
+    @property
+    def scene_id(self) -> str:
+        """Stable content hash: equal scenes (same numbers) get the same id."""
+        canonical = self.model_dump_json()
+        return "s-" + hashlib.sha256(canonical.encode()).hexdigest()[:16]
+
+
+Arrangement = Literal["default", "close", "far"]
+
+ROBOT_DISTANCE_BOUNDS: dict[str, tuple[float, float]] = {
+    "default": (0.5, 5.0),
+    "close": (0.5, 2.0),
+    "far": (2.0, 5.0),
+}
+"""(min, max) distance between robot bases per arrangement (method.md §A.2)."""
+
+BASE_XY_RANGE = 1.5
+OBSTACLE_XY_RANGE = 2.0
+OBSTACLE_Z_RANGE = (0.1, 1.75)
+OBSTACLE_BASE_DISTANCE = (0.5, 1.25)
+OBSTACLE_SPACING = (0.1, 10.0)
+OBSTACLE_SCALE = 0.1
+MAX_PLACEMENT_DRAWS = 1_000_000
+
+
+class GenerateSpec(StrictModel):
+    """The paper's scene generator: `robots` arms, `obstacles` alternating cubes/spheres."""
+
+    robots: Annotated[int, Strict(), Field(ge=1, le=MAX_ROBOTS)] = 3
+    obstacles: Annotated[int, Strict(), Field(ge=0, le=MAX_OBSTACLES)] = 25
+    arrangement: Arrangement = "default"
+    seed: Annotated[int, Strict(), Field(ge=0, lt=2**32)] = 0
+    urdf: Annotated[str, Field(min_length=1, max_length=200)] = DEFAULT_URDF
+
+    @field_validator("urdf")
+    @classmethod
+    def _safe_urdf(cls, value: str) -> str:
+        resolve_urdf(value)
+        return value
+
+
+def resolve_urdf(urdf: str) -> Path:
+    """Path of a URDF inside `pybullet_data`; anything that escapes that root is refused."""
+    import pybullet_data
+
+    root = Path(pybullet_data.getDataPath()).resolve()
+    candidate = Path(urdf)
+    if candidate.is_absolute() or ".." in candidate.parts or not urdf.endswith(".urdf"):
+        raise InvalidInput(f"urdf {urdf!r} must be a relative .urdf path inside pybullet_data")
+    path = (root / candidate).resolve()
+    if root not in path.parents or not path.is_file():
+        raise InvalidInput(f"urdf {urdf!r} is not a file in pybullet_data ({root})")
+    return path
+
+
+def quaternion_from_euler(roll: float, pitch: float, yaw: float) -> Quaternion:
+    """PyBullet's `getQuaternionFromEuler`: R = Rz(yaw)·Ry(pitch)·Rx(roll), as [x, y, z, w]."""
+    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
+    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
+    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
+    return (
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
+        cr * cp * cy + sr * sp * sy,
+    )
+
+
+def _place(
+    rng: np.random.RandomState,
+    count: int,
+    draw: list[tuple[float, float]],
+    fixed: list[np.ndarray],
+    fixed_bounds: tuple[float, float],
+    own_bounds: tuple[float, float],
+    what: str,
+) -> list[np.ndarray]:
+    """The authors' rejection routine: a candidate must be ≥ min from every point and ≤ max
+    from at least one, both against the `fixed` points and against earlier accepted ones."""
+    accepted: list[np.ndarray] = []
+    for _ in range(MAX_PLACEMENT_DRAWS):
+        if len(accepted) == count:
+            return accepted
+        candidate = np.array([rng.uniform(lo, hi) for lo, hi in draw] + [0.0] * (3 - len(draw)))
+        if not _admissible(candidate, fixed, fixed_bounds) or not _admissible(
+            candidate, accepted, own_bounds
+        ):
+            continue
+        accepted.append(candidate)
+    raise InvalidInput(f"could not place {count} {what} in {MAX_PLACEMENT_DRAWS} draws")
+
+
+def _admissible(candidate: np.ndarray, points: list[np.ndarray], bounds: tuple[float, float]) -> bool:
+    if not points:
+        return True
+    distances = np.linalg.norm(np.asarray(points) - candidate, axis=1)
+    return bool(distances.min() >= bounds[0] and distances.min() <= bounds[1])
+
+
+def generate_scene(spec: GenerateSpec) -> Scene:
+    """The authors' environment for `spec` (bases, yaws, obstacle poses), fully expanded."""
+    rng = np.random.RandomState(spec.seed)
+    bounds = ROBOT_DISTANCE_BOUNDS[spec.arrangement]
+    xy = (-BASE_XY_RANGE, BASE_XY_RANGE)
+    bases = _place(rng, spec.robots, [xy, xy], [], (0.0, math.inf), bounds, "robot bases")
+    yaws = [float(rng.uniform(0, 2 * math.pi, size=3)[2]) for _ in bases]  # roll, pitch zeroed
+    oxy = (-OBSTACLE_XY_RANGE, OBSTACLE_XY_RANGE)
+    centres = _place(
+        rng,
+        spec.obstacles,
+        [oxy, oxy, OBSTACLE_Z_RANGE],
+        bases,
+        OBSTACLE_BASE_DISTANCE,
+        OBSTACLE_SPACING,
+        "obstacles",
+    )
+    obstacles: list[BoxObstacle | SphereObstacle] = []
+    for index, centre in enumerate(centres):
+        roll, pitch, yaw = rng.uniform(0, 2 * math.pi, size=3)
+        pose = {
+            "position": tuple(float(c) for c in centre),
+            "orientation": quaternion_from_euler(float(roll), float(pitch), float(yaw)),
+        }
+        if index % 2 == 0:
+            obstacles.append(BoxObstacle(half_extents=(OBSTACLE_SCALE,) * 3, **pose))
+        else:
+            obstacles.append(SphereObstacle(radius=OBSTACLE_SCALE, **pose))
+    robots = [
+        Robot(
+            urdf=spec.urdf,
+            base_position=(float(b[0]), float(b[1]), 0.0),
+            base_orientation=quaternion_from_euler(0.0, 0.0, yaw),
+        )
+        for b, yaw in zip(bases, yaws, strict=True)
+    ]
+    return Scene(robots=robots, obstacles=obstacles)

@@ -1,0 +1,122 @@
+"""The training request: which scene, which data, which model. Shared by CLI, worker and API.
+
+Every model here rejects unknown fields, so a typo in a parameter name is an error instead
+of a silently ignored setting. A request's content hash is its model id: the same request
+(seeded end to end) always produces the same model, so re-running it publishes nothing new.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from typing import Annotated, Literal
+
+from pydantic import Field, Strict
+
+from deepcollide_core.scene import FiniteFloat, GenerateSpec, Scene, StrictModel
+
+StrictInt = Annotated[int, Strict()]
+Seed = Annotated[int, Strict(), Field(ge=0, lt=2**32)]
+
+MAX_TRAIN_SAMPLES = 2_000_000
+MAX_TEST_SAMPLES = 200_000
+
+
+class GeneratedScene(StrictModel):
+    """`{"generate": {...}}`: a scene from the paper's generator."""
+
+    generate: GenerateSpec
+
+
+SceneSource = GeneratedScene | Scene
+
+Sampling = Literal["uniform", "rejection", "combo"]
+
+
+class DatasetSpec(StrictModel):
+    """How many labelled configurations to draw, and how.
+
+    `rejection` keeps only configurations whose deepest robot–obstacle penetration is at most
+    `max_penetration` × the obstacle's size (cube edge or sphere diameter); `combo` draws half
+    uniform, half rejection. `self_collision` and `floor` add those contacts to the label
+    (both off: the paper's rule).
+    """
+
+    train: Annotated[int, Strict(), Field(ge=10, le=MAX_TRAIN_SAMPLES)] = 30_000
+    test: Annotated[int, Strict(), Field(ge=0, le=MAX_TEST_SAMPLES)] = 5_000
+    sampling: Sampling = "uniform"
+    seed: Seed = 0
+    validation_fraction: Annotated[FiniteFloat, Field(gt=0.0, lt=0.5)] = 0.05
+    max_penetration: Annotated[FiniteFloat, Field(gt=0.0, le=1.0)] = 0.075
+    self_collision: bool = False
+    floor: bool = False
+
+
+Recipe = Literal["default", "paper"]
+Features = Literal["fk", "joints"]
+
+
+class DeepCollideParams(StrictModel):
+    """The paper's network (method.md §D) and our clean training recipe.
+
+    `recipe="paper"`: L1 loss on ±1 targets with β on colliding samples, SGD 1e-3 momentum 0.9,
+    cosine schedule, 50 epochs, batch 512, output BatchNorm. `recipe="default"`: BCE-with-logits
+    with pos_weight β, AdamW, one-cycle schedule, reshuffled batches, checkpoint on the full
+    validation loss, standardised features, no output BatchNorm. `None` means "the recipe's value".
+    """
+
+    frequencies: Annotated[int, Strict(), Field(ge=0, le=32)] = 12
+    sigma: Annotated[FiniteFloat, Field(gt=0.0, le=100.0)] = 1.0
+    beta: Annotated[FiniteFloat, Field(gt=0.0, le=10_000.0)] = 1.0
+    recipe: Recipe = "default"
+    features: Features = "fk"
+    hidden: Annotated[int, Strict(), Field(ge=8, le=4096)] = 256
+    positional_encoding: bool = True
+    skip: bool = True
+    output_bn: bool | None = None
+    epochs: Annotated[int, Strict(), Field(ge=1, le=1000)] | None = None
+    batch_size: Annotated[int, Strict(), Field(ge=8, le=65_536)] = 512
+    learning_rate: Annotated[FiniteFloat, Field(gt=0.0, le=10.0)] | None = None
+    seed: Seed = 0
+
+
+class FastronParams(StrictModel):
+    """Fastron FK (method.md §E): kernel perceptron with a rational-quadratic kernel."""
+
+    gamma: Annotated[FiniteFloat, Field(gt=0.0, le=1e4)] = 1.0
+    beta: Annotated[FiniteFloat, Field(gt=0.0, le=1e5)] = 1.0
+    max_updates: Annotated[int, Strict(), Field(ge=1, le=1_000_000)] = 30_000
+    max_support: Annotated[int, Strict(), Field(ge=1, le=1_000_000)] = 30_000
+
+
+class DeepCollideSpec(StrictModel):
+    kind: Literal["deepcollide"] = "deepcollide"
+    params: DeepCollideParams = DeepCollideParams()
+
+
+class FastronSpec(StrictModel):
+    kind: Literal["fastron"]
+    params: FastronParams = FastronParams()
+
+
+ModelSpec = Annotated[DeepCollideSpec | FastronSpec, Field(discriminator="kind")]
+
+
+class TrainingRequest(StrictModel):
+    """Scene → dataset → model: everything a job needs, JSON-serialisable."""
+
+    scene: SceneSource
+    dataset: DatasetSpec = DatasetSpec()
+    model: ModelSpec = DeepCollideSpec()
+
+    @property
+    def model_id(self) -> str:
+        """Content hash of the request: the id its model is published under."""
+        canonical = self.model_dump_json()
+        return "m-" + hashlib.sha256(canonical.encode()).hexdigest()[:16]
+
+
+def resolve_scene(source: SceneSource) -> Scene:
+    """The explicit scene of a request, running the generator when asked to."""
+    from deepcollide_core.scene import generate_scene
+
+    return generate_scene(source.generate) if isinstance(source, GeneratedScene) else source
