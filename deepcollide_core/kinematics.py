@@ -1,0 +1,194 @@
+"""Batched forward kinematics of a whole scene in torch (CPU or GPU).
+
+The paper's features are the world positions of every moving link's centre of mass
+(PyBullet's `getLinkState(...)[0]`), which sit off the joint axes and therefore carry the
+link orientations that frame origins lose (findings.md). `SceneKinematics` computes them
+from joint angles so that a stored model answers raw configurations.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from deepcollide_core.scene import Scene, resolve_urdf
+from deepcollide_core.urdf import JointSpec, parse_urdf
+
+
+def rotation_from_rpy(rpy: tuple[float, float, float]) -> np.ndarray:
+    """URDF fixed-axis roll/pitch/yaw: R = Rz(yaw)·Ry(pitch)·Rx(roll)."""
+    r, p, y = rpy
+    rx = np.array([[1, 0, 0], [0, math.cos(r), -math.sin(r)], [0, math.sin(r), math.cos(r)]])
+    ry = np.array([[math.cos(p), 0, math.sin(p)], [0, 1, 0], [-math.sin(p), 0, math.cos(p)]])
+    rz = np.array([[math.cos(y), -math.sin(y), 0], [math.sin(y), math.cos(y), 0], [0, 0, 1]])
+    return rz @ ry @ rx
+
+
+def rotation_from_quaternion(q: tuple[float, float, float, float]) -> np.ndarray:
+    """Rotation matrix of a unit quaternion [x, y, z, w]."""
+    x, y, z, w = q
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+class RobotChain:
+    """One arm: base pose plus its joints in PyBullet link order."""
+
+    def __init__(
+        self,
+        base_position: tuple[float, float, float],
+        base_orientation: tuple[float, float, float, float],
+        joints: list[JointSpec],
+        urdf: str = "",
+    ) -> None:
+        self.base_position = base_position
+        self.base_orientation = base_orientation
+        self.joints = joints
+        self.urdf = urdf
+
+    @property
+    def movable(self) -> list[JointSpec]:
+        return [j for j in self.joints if j.movable]
+
+    def to_config(self) -> dict[str, Any]:
+        return {
+            "urdf": self.urdf,
+            "base_position": list(self.base_position),
+            "base_orientation": list(self.base_orientation),
+            "joints": [j.to_dict() for j in self.joints],
+        }
+
+    @classmethod
+    def from_config(cls, cfg: dict[str, Any]) -> RobotChain:
+        bp = [float(v) for v in cfg["base_position"]]
+        bo = [float(v) for v in cfg["base_orientation"]]
+        return cls(
+            (bp[0], bp[1], bp[2]),
+            (bo[0], bo[1], bo[2], bo[3]),
+            [JointSpec.from_dict(j) for j in cfg["joints"]],
+            str(cfg.get("urdf", "")),
+        )
+
+
+class SceneKinematics(nn.Module):
+    """q (n, dof) → link COM world positions (n, feature_dim), robot-major, link, xyz.
+
+    Every constant (joint origins, axes, COM offsets, base poses) is a buffer, so `.to(device)`
+    and `.to(dtype)` move the whole chain; the Python loop runs over links, each step batched.
+    """
+
+    lower: torch.Tensor
+    upper: torch.Tensor
+
+    def __init__(self, chains: list[RobotChain]) -> None:
+        super().__init__()
+        self.chains = chains
+        self.num_robots = len(chains)
+        self._joint_counts = [len(c.movable) for c in chains]
+        self._link_counts = [len(c.joints) for c in chains]
+        self.dof = sum(self._joint_counts)
+        self.feature_dim = 3 * sum(self._link_counts)
+        lower = [j.lower for c in chains for j in c.movable]
+        upper = [j.upper for c in chains for j in c.movable]
+        self.register_buffer("lower", torch.tensor(lower, dtype=torch.float64))
+        self.register_buffer("upper", torch.tensor(upper, dtype=torch.float64))
+        # Per link: parent index (in the flat link list, -1-r for robot r's base), the
+        # column of q that drives it (-1 if fixed), and its constant transforms.
+        parents, columns, kinds = [], [], []
+        origin_rot, origin_pos, axes, coms = [], [], [], []
+        base_rot, base_pos = [], []
+        link_offset, column = 0, 0
+        for r, chain in enumerate(chains):
+            base_rot.append(rotation_from_quaternion(chain.base_orientation))
+            base_pos.append(chain.base_position)
+            for joint in chain.joints:
+                parents.append(-1 - r if joint.parent < 0 else link_offset + joint.parent)
+                columns.append(column if joint.movable else -1)
+                column += int(joint.movable)
+                kinds.append(joint.type)
+                origin_rot.append(rotation_from_rpy(joint.origin_rpy))
+                origin_pos.append(joint.origin_xyz)
+                axis = np.asarray(joint.axis, dtype=np.float64)
+                axes.append(axis / max(np.linalg.norm(axis), 1e-12))
+                coms.append(joint.com_xyz)
+            link_offset += len(chain.joints)
+        self._parents = parents
+        self._columns = columns
+        self._kinds = kinds
+        f64 = torch.float64
+        self.register_buffer("origin_rot", torch.tensor(np.array(origin_rot), dtype=f64))
+        self.register_buffer("origin_pos", torch.tensor(np.array(origin_pos), dtype=f64))
+        self.register_buffer("axes", torch.tensor(np.array(axes), dtype=f64))
+        self.register_buffer("coms", torch.tensor(np.array(coms), dtype=f64))
+        self.register_buffer("base_rot", torch.tensor(np.array(base_rot), dtype=f64))
+        self.register_buffer("base_pos", torch.tensor(np.array(base_pos), dtype=f64))
+
+    @classmethod
+    def from_scene(cls, scene: Scene) -> SceneKinematics:
+        chains = []
+        for robot in scene.robots:
+            _, joints = parse_urdf(resolve_urdf(robot.urdf))
+            chains.append(RobotChain(robot.base_position, robot.base_orientation, joints, robot.urdf))
+        return cls(chains)
+
+    def to_config(self) -> dict[str, Any]:
+        return {"robots": [c.to_config() for c in self.chains]}
+
+    @classmethod
+    def from_config(cls, cfg: dict[str, Any]) -> SceneKinematics:
+        return cls([RobotChain.from_config(c) for c in cfg["robots"]])
+
+    def joint_slice(self, robot: int) -> slice:
+        start = sum(self._joint_counts[:robot])
+        return slice(start, start + self._joint_counts[robot])
+
+    def feature_slice(self, robot: int) -> slice:
+        start = 3 * sum(self._link_counts[:robot])
+        return slice(start, start + 3 * self._link_counts[robot])
+
+    def link_frames(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """World rotation (n, L, 3, 3) and origin (n, L, 3) of every link frame."""
+        n = q.shape[0]
+        dtype = q.dtype
+        eye = torch.eye(3, dtype=dtype, device=q.device)
+        rots: list[torch.Tensor] = []
+        poss: list[torch.Tensor] = []
+        for link, parent in enumerate(self._parents):
+            if parent < 0:
+                p_rot = self.base_rot[-1 - parent].to(dtype).expand(n, 3, 3)
+                p_pos = self.base_pos[-1 - parent].to(dtype).expand(n, 3)
+            else:
+                p_rot, p_pos = rots[parent], poss[parent]
+            o_rot = self.origin_rot[link].to(dtype)
+            rot = p_rot @ o_rot
+            pos = p_pos + p_rot @ self.origin_pos[link].to(dtype)
+            column = self._columns[link]
+            if column >= 0:
+                angle = q[:, column]
+                axis = self.axes[link].to(dtype)
+                if self._kinds[link] == "prismatic":
+                    pos = pos + (rot @ axis) * angle[:, None]
+                else:
+                    k = torch.zeros(3, 3, dtype=dtype, device=q.device)
+                    k[0, 1], k[0, 2], k[1, 2] = -axis[2], axis[1], -axis[0]
+                    k = k - k.T
+                    s = torch.sin(angle)[:, None, None]
+                    c = torch.cos(angle)[:, None, None]
+                    rot = rot @ (eye + s * k + (1 - c) * (k @ k))
+            rots.append(rot)
+            poss.append(pos)
+        return torch.stack(rots, dim=1), torch.stack(poss, dim=1)
+
+    def forward(self, q: torch.Tensor) -> torch.Tensor:
+        rot, pos = self.link_frames(q)
+        com = pos + (rot @ self.coms.to(q.dtype)[None, :, :, None]).squeeze(-1)
+        return com.reshape(q.shape[0], self.feature_dim)

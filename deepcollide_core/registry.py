@@ -1,0 +1,320 @@
+"""A directory-backed registry of scenes, models and labelled dataset chunks.
+
+Layout under `root`::
+
+    scenes/<scene_id>.json                  the explicit scene, JSON
+    models/<model_id>/weights.safetensors   tensors (safetensors: no code runs on load)
+    models/<model_id>/manifest.json         metadata, including the sha256 of the weights
+    chunks/<key>/<index>.npz                labelled chunks of a fanned-out job
+    tmp/                                    in-flight writes (same filesystem, so renames are atomic)
+
+A model appears only through one `os.rename` of a complete temp directory, so readers see
+either nothing or both files; a crashed publish leaves only a temp directory, which is never
+listed and is removed by a later `Registry(...)`. Loading checks the sha256 before parsing.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+import re
+import shutil
+import tempfile
+import time
+import uuid
+import zipfile
+from collections.abc import Iterator
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import torch
+from pydantic import ValidationError
+from safetensors import SafetensorError
+from safetensors.torch import load as load_safetensors
+from safetensors.torch import save_file
+
+from deepcollide_core.errors import ArtifactCorrupt, InvalidInput, NotFound
+from deepcollide_core.scene import Scene
+
+if TYPE_CHECKING:
+    from deepcollide_core.dataset import Dataset
+
+WEIGHTS_FILE = "weights.safetensors"
+MANIFEST_FILE = "manifest.json"
+STALE_TMP_SECONDS = 3600.0
+"""Temp entries older than this (seconds) belong to a crashed writer: no publish takes an hour."""
+
+SCENE_ID = re.compile(r"^s-[0-9a-f]{16}$")
+MODEL_ID = re.compile(r"^m-[0-9a-f]{16}$")
+CHUNK_KEY = re.compile(r"^[a-z0-9-]{1,80}$")
+
+
+def _check(pattern: re.Pattern[str], value: object, what: str) -> str:
+    """Ids become path components, so anything but the strict pattern (e.g. `../x`) is refused."""
+    if not isinstance(value, str) or not pattern.fullmatch(value):
+        raise InvalidInput(f"{what} {value!r} does not match {pattern.pattern}")
+    return value
+
+
+def _fsync_path(path: Path) -> None:
+    """fsync a file or a directory (a directory's fsync makes a rename inside it durable)."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _write_durable(path: Path, data: bytes) -> None:
+    with open(path, "wb") as handle:
+        handle.write(data)
+        handle.flush()
+        os.fsync(handle.fileno())
+
+
+def _remove(path: Path) -> None:
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path, ignore_errors=True)
+    else:
+        path.unlink(missing_ok=True)
+
+
+class Registry:
+    """Scenes, models and chunks on one directory, safe for concurrent processes.
+
+    `clean_tmp=True` removes every temp entry (use only when no other process writes to this
+    root); otherwise only entries older than `STALE_TMP_SECONDS` are removed.
+    """
+
+    def __init__(self, root: Path | str, *, clean_tmp: bool = False) -> None:
+        self.root = Path(root)
+        self.scenes_dir = self.root / "scenes"
+        self.models_dir = self.root / "models"
+        self.chunks_dir = self.root / "chunks"
+        self.tmp_dir = self.root / "tmp"
+        for directory in (self.scenes_dir, self.models_dir, self.chunks_dir, self.tmp_dir):
+            directory.mkdir(parents=True, exist_ok=True)
+        self._clean_tmp(max_age_s=0.0 if clean_tmp else STALE_TMP_SECONDS)
+
+    def _clean_tmp(self, max_age_s: float) -> None:
+        cutoff = time.time() - max_age_s
+        for entry in self.tmp_dir.iterdir():
+            with contextlib.suppress(FileNotFoundError):
+                if entry.lstat().st_mtime <= cutoff:
+                    _remove(entry)
+
+    def _tmp_name(self, stem: str, suffix: str = "") -> Path:
+        return self.tmp_dir / f"{stem}.{uuid.uuid4().hex}{suffix}"
+
+    def _atomic_write(self, target: Path, data: bytes) -> None:
+        """Temp file in tmp/ → fsync → os.replace → fsync the parent: all or nothing."""
+        temp = self._tmp_name(target.name)
+        try:
+            _write_durable(temp, data)
+            os.replace(temp, target)
+        finally:
+            temp.unlink(missing_ok=True)
+        _fsync_path(target.parent)
+
+    def _retire(self, path: Path) -> None:
+        """Atomically take `path` out of view (rename into tmp/), then remove it at leisure."""
+        grave = self._tmp_name(path.name, ".deleted")
+        os.rename(path, grave)
+        _fsync_path(path.parent)
+        _remove(grave)
+
+    # Scenes --------------------------------------------------------------------------------
+
+    def put_scene(self, scene: Scene) -> str:
+        """Store a scene under its content hash; storing it again writes nothing."""
+        scene_id = scene.scene_id
+        path = self.scenes_dir / f"{scene_id}.json"
+        if not path.is_file():
+            self._atomic_write(path, scene.model_dump_json().encode())
+        return scene_id
+
+    def get_scene(self, scene_id: str) -> Scene:
+        path = self.scenes_dir / f"{_check(SCENE_ID, scene_id, 'scene id')}.json"
+        try:
+            text = path.read_text()
+        except FileNotFoundError:
+            raise NotFound(f"scene {scene_id} not found") from None
+        try:
+            return Scene.model_validate_json(text)
+        except ValidationError as exc:
+            raise ArtifactCorrupt(f"scene {scene_id}: stored JSON does not parse: {exc}") from exc
+
+    def list_scenes(self) -> list[str]:
+        """Ids of stored scenes, sorted."""
+        return sorted(
+            path.stem for path in self.scenes_dir.glob("*.json") if SCENE_ID.fullmatch(path.stem)
+        )
+
+    # Models --------------------------------------------------------------------------------
+
+    def _model_dir(self, model_id: str) -> Path:
+        return self.models_dir / _check(MODEL_ID, model_id, "model id")
+
+    def has_model(self, model_id: str) -> bool:
+        directory = self._model_dir(model_id)
+        return (directory / MANIFEST_FILE).is_file() and (directory / WEIGHTS_FILE).is_file()
+
+    def publish_model(
+        self, model_id: str, tensors: dict[str, torch.Tensor], manifest: dict[str, Any]
+    ) -> dict[str, Any]:
+        """Publish weights + manifest atomically; returns the stored manifest.
+
+        Adds `model_id`, `sha256` (of the weights file) and `created_at` (ISO 8601 UTC). If the
+        model exists already — also when another process wins a concurrent publish — the
+        existing manifest is returned and nothing is written: a model id is a content hash, so
+        the same id means the same model.
+        """
+        final = self._model_dir(model_id)
+        if manifest.get("model_id", model_id) != model_id:
+            raise InvalidInput(f"manifest model_id {manifest['model_id']!r} != {model_id!r}")
+        if self.has_model(model_id):
+            return self.get_manifest(model_id)
+        temp = Path(tempfile.mkdtemp(prefix=f"{model_id}.", dir=self.tmp_dir))
+        try:
+            weights = temp / WEIGHTS_FILE
+            save_file({name: t.detach().cpu().contiguous() for name, t in tensors.items()}, weights)
+            _fsync_path(weights)
+            with open(weights, "rb") as handle:
+                sha256 = hashlib.file_digest(handle, "sha256").hexdigest()
+            stored = {
+                **manifest,
+                "model_id": model_id,
+                "sha256": sha256,
+                "created_at": datetime.now(timezone.utc).isoformat(),
+            }
+            try:
+                text = json.dumps(stored, indent=2, sort_keys=True, allow_nan=False)
+            except ValueError as exc:  # NaN/inf would make the manifest invalid JSON for clients
+                raise InvalidInput(f"manifest of {model_id} is not strict JSON: {exc}") from exc
+            _write_durable(temp / MANIFEST_FILE, text.encode())
+            _fsync_path(temp)
+            try:
+                os.rename(temp, final)
+            except OSError:  # the target exists: a concurrent publish of the same id won
+                if not self.has_model(model_id):
+                    raise
+                return self.get_manifest(model_id)
+            _fsync_path(self.models_dir)
+            return stored
+        finally:
+            _remove(temp)
+
+    def get_manifest(self, model_id: str) -> dict[str, Any]:
+        """The manifest alone (no weights read, no checksum): cheap, for listings."""
+        path = self._model_dir(model_id) / MANIFEST_FILE
+        try:
+            text = path.read_text()
+        except FileNotFoundError:
+            raise NotFound(f"model {model_id} not found") from None
+        try:
+            manifest = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise ArtifactCorrupt(f"model {model_id}: manifest is not JSON: {exc}") from exc
+        if not isinstance(manifest, dict) or not isinstance(manifest.get("sha256"), str):
+            raise ArtifactCorrupt(f"model {model_id}: manifest lacks a sha256")
+        return manifest
+
+    def load_model(self, model_id: str) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+        """Weights and manifest, after checking the weights' sha256 against the manifest.
+
+        The bytes are read once, hashed, then parsed by safetensors (never pickle), so what
+        was checked is what is parsed.
+        """
+        manifest = self.get_manifest(model_id)
+        try:
+            data = (self._model_dir(model_id) / WEIGHTS_FILE).read_bytes()
+        except FileNotFoundError:
+            raise ArtifactCorrupt(f"model {model_id}: weights file missing") from None
+        digest = hashlib.sha256(data).hexdigest()
+        if digest != manifest["sha256"]:
+            raise ArtifactCorrupt(
+                f"model {model_id}: weights sha256 {digest} != manifest {manifest['sha256']}"
+            )
+        try:
+            tensors = load_safetensors(data)
+        except (SafetensorError, ValueError) as exc:
+            raise ArtifactCorrupt(f"model {model_id}: weights are not valid safetensors: {exc}") from exc
+        return tensors, manifest
+
+    def _model_ids(self) -> Iterator[str]:
+        for directory in self.models_dir.iterdir():
+            if MODEL_ID.fullmatch(directory.name) and directory.is_dir():
+                yield directory.name
+
+    def list_models(self) -> list[dict[str, Any]]:
+        """Manifests of complete models, oldest first; unreadable ones are left to `verify`."""
+        manifests = []
+        for model_id in self._model_ids():
+            with contextlib.suppress(NotFound, ArtifactCorrupt):
+                if self.has_model(model_id):
+                    manifests.append(self.get_manifest(model_id))
+        return sorted(manifests, key=lambda m: (str(m.get("created_at", "")), m["model_id"]))
+
+    def delete_model(self, model_id: str) -> None:
+        """Remove a model atomically: it disappears from view in one rename."""
+        directory = self._model_dir(model_id)
+        try:
+            self._retire(directory)
+        except FileNotFoundError:
+            raise NotFound(f"model {model_id} not found") from None
+
+    def verify(self) -> dict[str, str]:
+        """Check every stored model: id → "ok" or the reason it fails to load."""
+        report = {}
+        for model_id in sorted(self._model_ids()):
+            try:
+                self.load_model(model_id)
+            except (NotFound, ArtifactCorrupt) as exc:
+                report[model_id] = str(exc)
+            else:
+                report[model_id] = "ok"
+        return report
+
+    # Dataset chunks ------------------------------------------------------------------------
+
+    def _chunk_path(self, key: str, index: int) -> Path:
+        _check(CHUNK_KEY, key, "chunk key")
+        if type(index) is not int or index < 0:
+            raise InvalidInput(f"chunk index {index!r} must be a non-negative int")
+        return self.chunks_dir / key / f"{index}.npz"
+
+    def put_chunk(self, key: str, index: int, dataset: Dataset) -> None:
+        """Store one labelled chunk (temp file + os.replace, so readers never see half)."""
+        path = self._chunk_path(key, index)
+        path.parent.mkdir(exist_ok=True)
+        temp = self._tmp_name(f"{key}-{index}", ".npz")
+        try:
+            dataset.save_npz(temp)
+            _fsync_path(temp)
+            os.replace(temp, path)
+        finally:
+            temp.unlink(missing_ok=True)
+        _fsync_path(path.parent)
+
+    def has_chunk(self, key: str, index: int) -> bool:
+        return self._chunk_path(key, index).is_file()
+
+    def get_chunk(self, key: str, index: int) -> Dataset:
+        from deepcollide_core.dataset import Dataset
+
+        path = self._chunk_path(key, index)
+        if not path.is_file():
+            raise NotFound(f"chunk {key}/{index} not found")
+        try:
+            return Dataset.load_npz(path)
+        except (OSError, ValueError, KeyError, zipfile.BadZipFile) as exc:
+            raise ArtifactCorrupt(f"chunk {key}/{index} does not load: {exc}") from exc
+
+    def delete_chunks(self, key: str) -> None:
+        """Remove every chunk under `key`; no-op when there are none (safe to repeat)."""
+        directory = self.chunks_dir / _check(CHUNK_KEY, key, "chunk key")
+        with contextlib.suppress(FileNotFoundError):
+            self._retire(directory)

@@ -1,0 +1,221 @@
+"""Ground-truth labels from PyBullet: a DIRECT-mode world built from a scene.
+
+The label is the paper's rule (method.md §B): a configuration collides iff some robot link
+penetrates an obstacle or another robot (signed distance < 0). Self-collision and floor
+contact are optional extra terms. Labels come from PyBullet's broadphase pipeline
+(`performCollisionDetection` + `getContactPoints`), which agrees with the authors' Python loop
+over link pairs on all but 1 of 72 000 samples (method.md §B.2) and is ~20× faster.
+
+Each call names its physics client explicitly, so several worlds can live in one process.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from types import TracebackType
+
+import numpy as np
+import pybullet
+import pybullet_data
+
+from deepcollide_core.errors import InvalidInput
+from deepcollide_core.scene import BoxObstacle, Scene, SphereObstacle, resolve_urdf
+
+OBSTACLE_COLOUR = (0.85, 0.35, 0.25, 1.0)
+ROBOT_COLOUR = (0.9, 0.9, 0.92, 1.0)
+
+
+@dataclass(frozen=True)
+class LabelOptions:
+    """Which contacts count. Both off is the paper's rule."""
+
+    self_collision: bool = False
+    floor: bool = False
+
+
+@dataclass
+class Labels:
+    """Labels of a batch of configurations, with per-term detail."""
+
+    collision: np.ndarray  # (n,) uint8, 1 = collision
+    terms: np.ndarray  # (n, T) uint8, one column per term in `term_names`
+    term_names: list[str]
+    penetration: np.ndarray  # (n,) float32, deepest counted penetration depth in metres (>= 0)
+    obstacle_depth_ratio: np.ndarray  # (n,) float32, max over robot–obstacle contacts of depth/size
+
+
+def term_names(num_robots: int, options: LabelOptions) -> list[str]:
+    """Names of the OR-terms of the label: each arm vs the environment, each pair of arms."""
+    names = [f"arm{r}-env" for r in range(num_robots)]
+    names += [f"arm{i}-arm{j}" for i in range(num_robots) for j in range(i + 1, num_robots)]
+    if options.self_collision:
+        names += [f"arm{r}-self" for r in range(num_robots)]
+    return names
+
+
+class CollisionWorld:
+    """A PyBullet world for one scene. Use as a context manager; it disconnects on exit."""
+
+    def __init__(self, scene: Scene, options: LabelOptions | None = None, visual: bool = False):
+        self.scene = scene
+        self.options = options or LabelOptions()
+        self.client = pybullet.connect(pybullet.DIRECT)
+        try:
+            self._build(visual)
+        except Exception:
+            pybullet.disconnect(self.client)
+            raise
+        self.term_names = term_names(len(scene.robots), self.options)
+        self._term_index = {name: i for i, name in enumerate(self.term_names)}
+
+    def _build(self, visual: bool) -> None:
+        c = self.client
+        pybullet.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=c)
+        self.plane = pybullet.loadURDF("plane.urdf", physicsClientId=c)
+        flags = pybullet.URDF_USE_SELF_COLLISION if self.options.self_collision else 0
+        self.robots: list[int] = []
+        self.movable: list[list[int]] = []
+        for robot in self.scene.robots:
+            body = pybullet.loadURDF(
+                str(resolve_urdf(robot.urdf)),
+                robot.base_position,
+                robot.base_orientation,
+                useFixedBase=True,
+                flags=flags,
+                physicsClientId=c,
+            )
+            joints = range(pybullet.getNumJoints(body, physicsClientId=c))
+            self.movable.append(
+                [
+                    j
+                    for j in joints
+                    if pybullet.getJointInfo(body, j, physicsClientId=c)[2]
+                    != pybullet.JOINT_FIXED
+                ]
+            )
+            if visual:
+                for link in range(-1, pybullet.getNumJoints(body, physicsClientId=c)):
+                    pybullet.changeVisualShape(
+                        body, link, rgbaColor=ROBOT_COLOUR, physicsClientId=c
+                    )
+            self.robots.append(body)
+        self.dof = sum(len(m) for m in self.movable)
+        self.obstacles: list[int] = []
+        self.obstacle_sizes: dict[int, float] = {}
+        for obstacle in self.scene.obstacles:
+            body = self._add_obstacle(obstacle, visual)
+            self.obstacles.append(body)
+            self.obstacle_sizes[body] = obstacle.size
+        self._robot_index = {body: r for r, body in enumerate(self.robots)}
+
+    def _add_obstacle(self, obstacle: BoxObstacle | SphereObstacle, visual: bool) -> int:
+        c = self.client
+        if isinstance(obstacle, BoxObstacle):
+            shape = {"shapeType": pybullet.GEOM_BOX, "halfExtents": obstacle.half_extents}
+        else:
+            shape = {"shapeType": pybullet.GEOM_SPHERE, "radius": obstacle.radius}
+        collision = pybullet.createCollisionShape(physicsClientId=c, **shape)  # type: ignore[arg-type]
+        visual_shape = -1
+        if visual:
+            visual_shape = pybullet.createVisualShape(
+                rgbaColor=OBSTACLE_COLOUR,
+                physicsClientId=c,
+                **shape,  # type: ignore[arg-type]
+            )
+        return int(
+            pybullet.createMultiBody(
+                baseMass=0,
+                baseCollisionShapeIndex=collision,
+                baseVisualShapeIndex=visual_shape,
+                basePosition=obstacle.position,
+                baseOrientation=obstacle.orientation,
+                physicsClientId=c,
+            )
+        )
+
+    def __enter__(self) -> CollisionWorld:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self.client >= 0 and pybullet.isConnected(self.client):
+            pybullet.disconnect(self.client)
+        self.client = -1
+
+    def set_configuration(self, q: np.ndarray) -> None:
+        """Put every joint of every arm at `q` (dof,), radians, robot-major."""
+        c = self.client
+        column = 0
+        for body, joints in zip(self.robots, self.movable, strict=True):
+            for joint in joints:
+                pybullet.resetJointState(body, joint, float(q[column]), physicsClientId=c)
+                column += 1
+
+    def _check(self, q: np.ndarray) -> np.ndarray:
+        q = np.asarray(q, dtype=np.float64)
+        if q.ndim != 2 or q.shape[1] != self.dof:
+            raise InvalidInput(f"configurations must have shape (n, {self.dof}), got {q.shape}")
+        return q
+
+    def label(self, q: np.ndarray) -> Labels:
+        """Label every row of `q` (n, dof)."""
+        q = self._check(q)
+        n = q.shape[0]
+        terms = np.zeros((n, len(self.term_names)), dtype=np.uint8)
+        penetration = np.zeros(n, dtype=np.float32)
+        ratio = np.zeros(n, dtype=np.float32)
+        for i in range(n):
+            self.set_configuration(q[i])
+            penetration[i], ratio[i] = self._contacts(terms[i])
+        collision = terms.max(axis=1) if terms.shape[1] else np.zeros(n, dtype=np.uint8)
+        return Labels(collision, terms, list(self.term_names), penetration, ratio)
+
+    def _contacts(self, row: np.ndarray) -> tuple[float, float]:
+        """Fill one row of term labels; return (deepest depth, deepest obstacle depth ratio)."""
+        c = self.client
+        pybullet.performCollisionDetection(physicsClientId=c)
+        deepest, deepest_ratio = 0.0, 0.0
+        for contact in pybullet.getContactPoints(physicsClientId=c):
+            distance = contact[8]
+            if distance >= 0:
+                continue
+            term = self._term_of(contact[1], contact[2])
+            if term is None:
+                continue
+            row[self._term_index[term]] = 1
+            deepest = max(deepest, -distance)
+            for body in (contact[1], contact[2]):
+                if body in self.obstacle_sizes:
+                    deepest_ratio = max(deepest_ratio, -distance / self.obstacle_sizes[body])
+        return deepest, deepest_ratio
+
+    def _term_of(self, body_a: int, body_b: int) -> str | None:
+        robot_a = self._robot_index.get(body_a)
+        robot_b = self._robot_index.get(body_b)
+        if robot_a is None and robot_b is None:
+            return None  # obstacle–obstacle or obstacle–floor: never counted
+        if robot_a is not None and robot_b is not None:
+            if robot_a == robot_b:
+                return f"arm{robot_a}-self" if self.options.self_collision else None
+            i, j = sorted((robot_a, robot_b))
+            return f"arm{i}-arm{j}"
+        robot = robot_a if robot_a is not None else robot_b
+        other = body_b if robot_a is not None else body_a
+        if other == self.plane and not self.options.floor:
+            return None
+        return f"arm{robot}-env"
+
+    def seconds_per_configuration(self, q: np.ndarray) -> float:
+        """Wall-clock labeling time per configuration on these configurations, one thread."""
+        q = self._check(q)
+        start = time.perf_counter()
+        self.label(q)
+        return (time.perf_counter() - start) / max(len(q), 1)
