@@ -36,7 +36,11 @@ class Dataset:
 
     def rows(self, index: slice | np.ndarray) -> Dataset:
         return Dataset(
-            self.q[index], self.y[index], self.terms[index], self.term_names, self.penetration[index]
+            self.q[index],
+            self.y[index],
+            self.terms[index],
+            self.term_names,
+            self.penetration[index],
         )
 
     def split(self, fraction: float) -> tuple[Dataset, Dataset]:

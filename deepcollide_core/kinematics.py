@@ -29,8 +29,8 @@ def rotation_from_rpy(rpy: tuple[float, float, float]) -> np.ndarray:
 
 
 def rotation_from_quaternion(q: tuple[float, float, float, float]) -> np.ndarray:
-    """Rotation matrix of a unit quaternion [x, y, z, w]."""
-    x, y, z, w = q
+    """Rotation matrix of a quaternion [x, y, z, w] (normalised first)."""
+    x, y, z, w = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
     return np.array(
         [
             [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
@@ -137,7 +137,9 @@ class SceneKinematics(nn.Module):
         chains = []
         for robot in scene.robots:
             _, joints = parse_urdf(resolve_urdf(robot.urdf))
-            chains.append(RobotChain(robot.base_position, robot.base_orientation, joints, robot.urdf))
+            chains.append(
+                RobotChain(robot.base_position, robot.base_orientation, joints, robot.urdf)
+            )
         return cls(chains)
 
     def to_config(self) -> dict[str, Any]:

@@ -35,11 +35,15 @@ class StrictModel(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
+QUATERNION_NORM_TOLERANCE = 1e-3
+
+
 def _check_quaternion(q: Quaternion) -> Quaternion:
+    """Accept near-unit quaternions unchanged (normalising would shift the content hash)."""
     norm = math.sqrt(sum(c * c for c in q))
-    if not 0.5 < norm < 2.0:
-        raise ValueError(f"quaternion [x, y, z, w] must be close to unit length, got norm {norm:.3g}")
-    return tuple(c / norm for c in q)  # type: ignore[return-value]
+    if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
+        raise ValueError(f"quaternion [x, y, z, w] must have unit length, got norm {norm:.6g}")
+    return q
 
 
 class Robot(StrictModel):
@@ -191,7 +195,9 @@ def _place(
     raise InvalidInput(f"could not place {count} {what} in {MAX_PLACEMENT_DRAWS} draws")
 
 
-def _admissible(candidate: np.ndarray, points: list[np.ndarray], bounds: tuple[float, float]) -> bool:
+def _admissible(
+    candidate: np.ndarray, points: list[np.ndarray], bounds: tuple[float, float]
+) -> bool:
     if not points:
         return True
     distances = np.linalg.norm(np.asarray(points) - candidate, axis=1)

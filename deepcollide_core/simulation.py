@@ -21,6 +21,7 @@ import pybullet_data
 
 from deepcollide_core.errors import InvalidInput
 from deepcollide_core.scene import BoxObstacle, Scene, SphereObstacle, resolve_urdf
+from deepcollide_core.urdf import parse_urdf
 
 OBSTACLE_COLOUR = (0.85, 0.35, 0.25, 1.0)
 ROBOT_COLOUR = (0.9, 0.9, 0.92, 1.0)
@@ -90,8 +91,7 @@ class CollisionWorld:
                 [
                     j
                     for j in joints
-                    if pybullet.getJointInfo(body, j, physicsClientId=c)[2]
-                    != pybullet.JOINT_FIXED
+                    if pybullet.getJointInfo(body, j, physicsClientId=c)[2] != pybullet.JOINT_FIXED
                 ]
             )
             if visual:
@@ -101,6 +101,14 @@ class CollisionWorld:
                     )
             self.robots.append(body)
         self.dof = sum(len(m) for m in self.movable)
+        limits = [
+            (joint.lower, joint.upper)
+            for robot in self.scene.robots
+            for joint in parse_urdf(resolve_urdf(robot.urdf))[1]
+            if joint.movable
+        ]
+        self.lower = np.array([lo for lo, _ in limits])
+        self.upper = np.array([hi for _, hi in limits])
         self.obstacles: list[int] = []
         self.obstacle_sizes: dict[int, float] = {}
         for obstacle in self.scene.obstacles:

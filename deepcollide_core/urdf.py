@@ -122,8 +122,10 @@ def _joint_spec(
         parent=parent,
         origin_xyz=_floats(None if origin is None else origin.get("xyz"), (0.0, 0.0, 0.0)),
         origin_rpy=_floats(None if origin is None else origin.get("rpy"), (0.0, 0.0, 0.0)),
-        axis=_floats(None if joint.find("axis") is None else joint.find("axis").get("xyz"),  # type: ignore[union-attr]
-                     (1.0, 0.0, 0.0)),
+        axis=_floats(
+            None if joint.find("axis") is None else joint.find("axis").get("xyz"),  # type: ignore[union-attr]
+            (1.0, 0.0, 0.0),
+        ),
         lower=lower,
         upper=upper,
         child_link=child,

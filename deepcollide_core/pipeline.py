@@ -1,0 +1,233 @@
+"""The one function a job runs: scene → labelled data → model → evaluation → registry.
+
+The worker, the in-process job backend and the CLI all call `run_training`; the worker's
+fan-out calls `plan_chunks` / `label_chunk` on many machines and hands the merged rows back
+through `labelled=`. Every step is seeded, so a request always yields the same model and its
+content-hash id (`TrainingRequest.model_id`) makes publishing idempotent.
+"""
+
+from __future__ import annotations
+
+import platform
+import time
+from collections.abc import Callable
+from typing import Any, Literal
+
+import numpy as np
+import pybullet
+import torch
+from pydantic import Field
+
+import deepcollide_core
+from deepcollide_core.dataset import Dataset
+from deepcollide_core.evaluation import confusion, predict_proba, time_inference
+from deepcollide_core.kinematics import SceneKinematics
+from deepcollide_core.models import export_model, fit_model
+from deepcollide_core.registry import Registry
+from deepcollide_core.sampling import BLOCK_SIZE, label_rows
+from deepcollide_core.scene import Scene, StrictModel
+from deepcollide_core.simulation import CollisionWorld, LabelOptions
+from deepcollide_core.spec import TrainingRequest, resolve_scene
+
+ProgressCallback = Callable[[str, float], None]
+"""(stage, fraction of the whole job in 0..1). Stages: labeling, training, evaluating,
+publishing, done."""
+
+STAGE_SPANS = {"labeling": (0.0, 0.35), "training": (0.35, 0.9), "evaluating": (0.9, 0.97)}
+PYBULLET_TIMING_ROWS = 2000
+"""Test configurations re-labelled to time PyBullet when the labels came from chunk jobs."""
+
+
+class ChunkSpec(StrictModel):
+    """Rows [start, stop) of one split: the unit of work of a fan-out labeling job."""
+
+    split: Literal["train", "test"]
+    start: int = Field(ge=0)
+    stop: int = Field(gt=0)
+
+
+def label_options(request: TrainingRequest) -> LabelOptions:
+    return LabelOptions(request.dataset.self_collision, request.dataset.floor)
+
+
+def plan_chunks(request: TrainingRequest, chunk_size: int) -> list[ChunkSpec]:
+    """Cut both splits into chunks of about `chunk_size` rows (a multiple of the block size)."""
+    step = max(BLOCK_SIZE, chunk_size // BLOCK_SIZE * BLOCK_SIZE)
+    sizes: dict[Literal["train", "test"], int] = {
+        "train": request.dataset.train,
+        "test": request.dataset.test,
+    }
+    return [
+        ChunkSpec(split=split, start=start, stop=min(start + step, total))
+        for split, total in sizes.items()
+        for start in range(0, total, step)
+    ]
+
+
+def _label_split(
+    world: CollisionWorld,
+    request: TrainingRequest,
+    split: Literal["train", "test"],
+    start: int,
+    stop: int,
+) -> Dataset:
+    return label_rows(
+        world,
+        sampling="uniform" if split == "test" else request.dataset.sampling,
+        seed=request.dataset.seed,
+        split=split,
+        start=start,
+        stop=stop,
+        lower=world.lower,
+        upper=world.upper,
+        max_penetration=request.dataset.max_penetration,
+    )
+
+
+def label_chunk(request: TrainingRequest, chunk: ChunkSpec) -> Dataset:
+    """Label one chunk; identical to the same rows of an unchunked run.
+
+    The test split is always sampled uniformly: accuracy is reported on the distribution a
+    planner queries, whatever the training distribution was.
+    """
+    with CollisionWorld(resolve_scene(request.scene), label_options(request)) as world:
+        return _label_split(world, request, chunk.split, chunk.start, chunk.stop)
+
+
+def _report(progress: ProgressCallback | None, stage: str, fraction: float) -> None:
+    if progress is not None:
+        lo, hi = STAGE_SPANS.get(stage, (fraction, fraction))
+        progress(stage, lo + (hi - lo) * min(max(fraction, 0.0), 1.0))
+
+
+def label_request(
+    request: TrainingRequest, scene: Scene, progress: ProgressCallback | None = None
+) -> tuple[dict[str, Dataset], float]:
+    """Both splits, labelled in this process; also PyBullet's seconds per test configuration."""
+    sizes = {"train": request.dataset.train, "test": request.dataset.test}
+    total = sum(sizes.values())
+    parts: dict[str, list[Dataset]] = {"train": [], "test": []}
+    done, test_seconds = 0, 0.0
+    with CollisionWorld(scene, label_options(request)) as world:
+        for split in ("train", "test"):
+            for start in range(0, sizes[split], BLOCK_SIZE):
+                stop = min(start + BLOCK_SIZE, sizes[split])
+                began = time.perf_counter()
+                parts[split].append(_label_split(world, request, split, start, stop))  # type: ignore[arg-type]
+                if split == "test":
+                    test_seconds += time.perf_counter() - began
+                done += stop - start
+                _report(progress, "labeling", done / total)
+    labelled = {k: Dataset.concatenate(v) for k, v in parts.items() if v}
+    return labelled, test_seconds / max(sizes["test"], 1)
+
+
+def _versions() -> dict[str, str]:
+    return {
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "numpy": np.__version__,
+        "pybullet": str(pybullet.getAPIVersion()),
+        "deepcollide": deepcollide_core.__version__,
+    }
+
+
+def evaluate(
+    model: torch.nn.Module, test: Dataset, pybullet_seconds: float, train_seconds: float
+) -> dict[str, Any]:
+    """The `evaluation` block of DESIGN.md's metrics, plus the operating details."""
+    probabilities = predict_proba(model, test.q, device="cpu")
+    matrix = confusion(test.y, probabilities > 0.5)
+    timings: dict[str, Any] = {"cpu": time_inference(model, test.q, device="cpu")}
+    if torch.cuda.is_available():
+        timings["cuda"] = time_inference(model, test.q, device="cuda")
+    rate = test.collision_rate
+    return {
+        "accuracy": matrix.accuracy,
+        "tpr": matrix.tpr,
+        "tnr": matrix.tnr,
+        "balanced_accuracy": matrix.balanced_accuracy,
+        "confusion": matrix.to_dict(),
+        "test_collision_rate": rate,
+        "majority_accuracy": max(rate, 1 - rate),
+        "test_size": len(test),
+        "train_seconds": train_seconds,
+        "inference_seconds_per_config": {
+            "cpu": timings["cpu"].seconds_per_config,
+            "cuda": timings["cuda"].seconds_per_config if "cuda" in timings else None,
+        },
+        "inference_timing": {k: v.to_dict() for k, v in timings.items()},
+        "pybullet_seconds_per_config": pybullet_seconds,
+    }
+
+
+def run_training(
+    request: TrainingRequest,
+    registry: Registry,
+    *,
+    job_id: str | None = None,
+    progress: ProgressCallback | None = None,
+    labelled: dict[str, Dataset] | None = None,
+) -> str:
+    """Train and publish the model of `request`; return its id (at once if already published)."""
+    model_id = request.model_id
+    scene = resolve_scene(request.scene)
+    scene_id = registry.put_scene(scene)
+    if registry.has_model(model_id):
+        _report(progress, "done", 1.0)
+        return model_id
+    if labelled is None:
+        labelled, pybullet_seconds = label_request(request, scene, progress)
+    else:
+        pybullet_seconds = _time_pybullet(request, scene, labelled["test"])
+    train, validation = labelled["train"].split(request.dataset.validation_fraction)
+    kinematics = SceneKinematics.from_scene(scene)
+    _report(progress, "training", 0.0)
+    fit = fit_model(
+        request.model,
+        kinematics,
+        train.q,
+        train.y,
+        validation.q,
+        validation.y,
+        progress=lambda fraction: _report(progress, "training", fraction),
+    )
+    _report(progress, "evaluating", 0.0)
+    test = labelled.get("test")
+    evaluation = (
+        evaluate(fit.model, test, pybullet_seconds, fit.train_seconds) if test is not None else {}
+    )
+    evaluation["train_size"] = len(train)
+    evaluation["validation_size"] = len(validation)
+    _report(progress, "publishing", 0.97)
+    tensors, model_config = export_model(fit.model)
+    manifest = {
+        "model_id": model_id,
+        "kind": request.model.kind,
+        "params": request.model.params.model_dump(),
+        "scene_id": scene_id,
+        "request": request.model_dump(mode="json"),
+        "job_id": job_id,
+        "dof": kinematics.dof,
+        "joint_limits": {
+            "lower": kinematics.lower.tolist(),
+            "upper": kinematics.upper.tolist(),
+        },
+        "term_names": train.term_names,
+        "model_config": model_config,
+        "sizes": {"train": len(train), "validation": len(validation), "test": len(test or [])},
+        "training": {"epochs_run": fit.epochs_run, "history": fit.history},
+        "evaluation": evaluation,
+        "versions": _versions(),
+    }
+    registry.publish_model(model_id, tensors, manifest)
+    _report(progress, "done", 1.0)
+    return model_id
+
+
+def _time_pybullet(request: TrainingRequest, scene: Scene, test: Dataset) -> float:
+    rows = test.q[:PYBULLET_TIMING_ROWS]
+    if not len(rows):
+        return 0.0
+    with CollisionWorld(scene, label_options(request)) as world:
+        return world.seconds_per_configuration(rows)
