@@ -8,6 +8,7 @@ content-hash id (`TrainingRequest.model_id`) makes publishing idempotent.
 
 from __future__ import annotations
 
+import dataclasses
 import platform
 import time
 from collections.abc import Callable
@@ -156,7 +157,7 @@ def evaluate(
             "cpu": timings["cpu"].seconds_per_config,
             "cuda": timings["cuda"].seconds_per_config if "cuda" in timings else None,
         },
-        "inference_timing": {k: v.to_dict() for k, v in timings.items()},
+        "inference_timing": {k: dataclasses.asdict(v) for k, v in timings.items()},
         "pybullet_seconds_per_config": pybullet_seconds,
     }
 
