@@ -229,7 +229,8 @@ def models(registry: RegistryOption = Path("registry")) -> None:
     from deepcollide_core.registry import Registry
 
     table = Table(title=f"models in {registry}")
-    for column in ("model id", "kind", "scene", "accuracy", "created"):
+    table.add_column("model id", no_wrap=True, min_width=18)  # ids are copied: never elide
+    for column in ("kind", "scene", "accuracy", "created"):
         table.add_column(column)
     for manifest in Registry(registry).list_models():
         accuracy = manifest.get("evaluation", {}).get("accuracy")
