@@ -154,14 +154,17 @@ def metrics_table(title: str, evaluation: dict[str, Any]) -> Table:
         if seconds is not None:
             table.add_row(f"µs/config ({device})", f"{seconds * 1e6:.2f}")
     if evaluation.get("pybullet_seconds_per_config"):
-        table.add_row("µs/config (PyBullet)", f"{evaluation['pybullet_seconds_per_config'] * 1e6:.1f}")
+        table.add_row(
+            "µs/config (PyBullet)", f"{evaluation['pybullet_seconds_per_config'] * 1e6:.1f}"
+        )
     return table
 
 
 @app.command()
 def train(
     request_path: Annotated[
-        Path, typer.Argument(metavar="REQUEST", help="TrainingRequest JSON (the POST /scenes body).")
+        Path,
+        typer.Argument(metavar="REQUEST", help="TrainingRequest JSON (the POST /scenes body)."),
     ],
     registry: RegistryOption = Path("registry"),
 ) -> None:

@@ -30,7 +30,8 @@ def rotation_from_rpy(rpy: tuple[float, float, float]) -> np.ndarray:
 
 def rotation_from_quaternion(q: tuple[float, float, float, float]) -> np.ndarray:
     """Rotation matrix of a quaternion [x, y, z, w] (normalised first)."""
-    x, y, z, w = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
+    array = np.asarray(q, dtype=np.float64)
+    x, y, z, w = array / float(np.linalg.norm(array))
     return np.array(
         [
             [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
@@ -88,6 +89,12 @@ class SceneKinematics(nn.Module):
 
     lower: torch.Tensor
     upper: torch.Tensor
+    origin_rot: torch.Tensor
+    origin_pos: torch.Tensor
+    axes: torch.Tensor
+    coms: torch.Tensor
+    base_rot: torch.Tensor
+    base_pos: torch.Tensor
 
     def __init__(self, chains: list[RobotChain]) -> None:
         super().__init__()
@@ -118,7 +125,7 @@ class SceneKinematics(nn.Module):
                 origin_rot.append(rotation_from_rpy(joint.origin_rpy))
                 origin_pos.append(joint.origin_xyz)
                 axis = np.asarray(joint.axis, dtype=np.float64)
-                axes.append(axis / max(np.linalg.norm(axis), 1e-12))
+                axes.append(axis / max(float(np.linalg.norm(axis)), 1e-12))
                 coms.append(joint.com_xyz)
             link_offset += len(chain.joints)
         self._parents = parents

@@ -9,6 +9,7 @@ content-hash id (`TrainingRequest.model_id`) makes publishing idempotent.
 from __future__ import annotations
 
 import dataclasses
+import math
 import platform
 import time
 from collections.abc import Callable
@@ -114,7 +115,7 @@ def label_request(
             for start in range(0, sizes[split], BLOCK_SIZE):
                 stop = min(start + BLOCK_SIZE, sizes[split])
                 began = time.perf_counter()
-                parts[split].append(_label_split(world, request, split, start, stop))  # type: ignore[arg-type]
+                parts[split].append(_label_split(world, request, split, start, stop))
                 if split == "test":
                     test_seconds += time.perf_counter() - began
                 done += stop - start
@@ -133,6 +134,11 @@ def _versions() -> dict[str, str]:
     }
 
 
+def _finite_or_none(value: float) -> float | None:
+    """JSON has no NaN: a rate with an empty denominator (no collisions in the test set) is null."""
+    return value if math.isfinite(value) else None
+
+
 def evaluate(
     model: torch.nn.Module, test: Dataset, pybullet_seconds: float, train_seconds: float
 ) -> dict[str, Any]:
@@ -144,10 +150,10 @@ def evaluate(
         timings["cuda"] = time_inference(model, test.q, device="cuda")
     rate = test.collision_rate
     return {
-        "accuracy": matrix.accuracy,
-        "tpr": matrix.tpr,
-        "tnr": matrix.tnr,
-        "balanced_accuracy": matrix.balanced_accuracy,
+        "accuracy": _finite_or_none(matrix.accuracy),
+        "tpr": _finite_or_none(matrix.tpr),
+        "tnr": _finite_or_none(matrix.tnr),
+        "balanced_accuracy": _finite_or_none(matrix.balanced_accuracy),
         "confusion": matrix.to_dict(),
         "test_collision_rate": rate,
         "majority_accuracy": max(rate, 1 - rate),

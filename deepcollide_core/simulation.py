@@ -123,13 +123,13 @@ class CollisionWorld:
             shape = {"shapeType": pybullet.GEOM_BOX, "halfExtents": obstacle.half_extents}
         else:
             shape = {"shapeType": pybullet.GEOM_SPHERE, "radius": obstacle.radius}
-        collision = pybullet.createCollisionShape(physicsClientId=c, **shape)  # type: ignore[arg-type]
+        collision = pybullet.createCollisionShape(physicsClientId=c, **shape)
         visual_shape = -1
         if visual:
             visual_shape = pybullet.createVisualShape(
                 rgbaColor=OBSTACLE_COLOUR,
                 physicsClientId=c,
-                **shape,  # type: ignore[arg-type]
+                **shape,
             )
         return int(
             pybullet.createMultiBody(

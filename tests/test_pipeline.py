@@ -72,7 +72,9 @@ def test_predictor_answers_raw_configurations(trained: tuple[Registry, str]) -> 
         ([["a"] * 7], "must be numbers"),
     ],
 )
-def test_predictor_rejects_bad_input(trained: tuple[Registry, str], q: object, message: str) -> None:
+def test_predictor_rejects_bad_input(
+    trained: tuple[Registry, str], q: object, message: str
+) -> None:
     registry, model_id = trained
     with pytest.raises(InvalidInput, match=message.replace("[", r"\[").replace("]", r"\]")):
         Predictor.load(registry, model_id).predict_proba(q)

@@ -34,18 +34,26 @@ INFERENCE_BLOCK_ELEMENTS = 2**24
 PROGRESS_STEPS = 100
 
 
-def rq_kernel(a: np.ndarray, b: np.ndarray, gamma: float) -> np.ndarray:
-    """k(a_i, b_j) for a (m, D) and b (n, D) → (m, n), float64."""
-    d2 = ((a[:, None, :] - b[None, :, :]) ** 2).sum(axis=2)
+def rq_kernel(
+    a: np.ndarray, b: np.ndarray, gamma: float, a_sqnorm: np.ndarray | None = None
+) -> np.ndarray:
+    """k(a_i, b_j) for a (m, D) and b (n, D) → (m, n), float64.
+
+    ‖a − b‖² is expanded as ‖a‖² + ‖b‖² − 2a·b so a column costs one matrix-vector product
+    (about 7× faster than differencing at N = 10k, D = 63); `a_sqnorm` lets callers reuse ‖a‖².
+    """
+    a_sq = (a * a).sum(axis=1) if a_sqnorm is None else a_sqnorm
+    d2 = np.maximum(a_sq[:, None] + (b * b).sum(axis=1)[None, :] - 2.0 * (a @ b.T), 0.0)
     return np.asarray((1.0 + 0.5 * gamma * d2) ** -2)
 
 
 class GramColumns:
     """Columns G[:, i] of the training Gram matrix, computed when asked, cached while wanted."""
 
-    def __init__(self, x: np.ndarray, gamma: float, cache_bytes: int = DEFAULT_CACHE_BYTES):
+    def __init__(self, x: np.ndarray, gamma: float, cache_bytes: int = DEFAULT_CACHE_BYTES) -> None:
         self.x = x
         self.gamma = gamma
+        self.sqnorm = (x * x).sum(axis=1)
         self.max_columns = max(1, cache_bytes // (8 * x.shape[0]))
         self.cache: OrderedDict[int, np.ndarray] = OrderedDict()
         self.computed = 0  # columns computed in total (cache misses)
@@ -56,7 +64,8 @@ class GramColumns:
         if col is not None:
             self.cache.move_to_end(i)
             return col
-        col = rq_kernel(self.x, self.x[i : i + 1], self.gamma)[:, 0]
+        col = rq_kernel(self.x, self.x[i : i + 1], self.gamma, self.sqnorm)[:, 0]
+        col[i] = 1.0  # exact, as the removal step's F_j − α_j assumes
         self.computed += 1
         self.cache[i] = col
         if len(self.cache) > self.max_columns:

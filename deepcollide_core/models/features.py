@@ -26,6 +26,9 @@ MIN_FEATURE_STD = 1e-6
 class FeatureMap(nn.Module):
     """q (n, dof) float32 radians → features (n, out_dim) float32."""
 
+    mean: torch.Tensor  # present only with standardize=True
+    std: torch.Tensor
+
     def __init__(
         self, kinematics: SceneKinematics, kind: Features = "fk", standardize: bool = False
     ) -> None:
