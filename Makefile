@@ -1,0 +1,78 @@
+# DeepCollide developer tasks; `make help` lists them.
+# Every target calls the tools inside $(VENV) by path, so nothing needs activating. Override on the
+# command line, e.g. `make test VENV=/opt/venv PYTEST_ARGS="-x tests/test_scene.py"`.
+
+SHELL := /bin/bash
+.DEFAULT_GOAL := help
+
+VENV ?= .venv
+PY ?= python3
+BIN := $(VENV)/bin
+PYTHON := $(BIN)/python
+# Installed on its own, before the package: left to the resolver, `torch>=2.3` would pull a
+# multi-GB CUDA build. requirements/ci.txt pins the same version for everything else.
+TORCH_VERSION := 2.13.0
+CONSTRAINTS := requirements/ci.txt
+# Written after a successful install, so `make install` is a no-op until its inputs change.
+STAMP := $(VENV)/.deepcollide-installed
+# tests/ and benchmarks/ have no __init__.py; package bases make `tests.helpers` one module.
+MYPY_PATHS ?= deepcollide_core service worker tests benchmarks
+PYTEST_ARGS ?=
+IMAGE ?= deepcollide
+
+.PHONY: help install lint format test test-fast demo bench serve worker \
+	docker-build docker-build-cuda compose-up compose-down
+
+help: ## List the targets
+	@awk 'BEGIN {FS = ":.*## "} /^[a-z][a-z-]*:.*## / {printf "  %-18s %s\n", $$1, $$2}' \
+		$(MAKEFILE_LIST)
+
+install: $(STAMP) ## Create the venv (VENV), install the pinned CPU torch, then -e .[dev]
+
+$(PYTHON):
+	$(PY) -m venv $(VENV)
+
+$(STAMP): pyproject.toml $(CONSTRAINTS) | $(PYTHON)
+	$(PYTHON) -m pip install -c $(CONSTRAINTS) torch==$(TORCH_VERSION)
+	$(PYTHON) -m pip install -c $(CONSTRAINTS) -e '.[dev]'
+	touch $@
+
+lint: ## ruff check, ruff format --check and mypy (every function typed)
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+	$(BIN)/mypy --explicit-package-bases $(MYPY_PATHS)
+
+format: ## Apply ruff's fixes and formatting in place
+	$(BIN)/ruff check --fix .
+	$(BIN)/ruff format .
+
+test: ## The whole test suite (extra pytest options via PYTEST_ARGS)
+	$(PYTHON) -m pytest -q $(PYTEST_ARGS)
+
+test-fast: ## The suite without tests marked slow
+	$(PYTHON) -m pytest -q -m "not slow" $(PYTEST_ARGS)
+
+demo: install ## API + worker, train a small scene through HTTP, print predictions and metrics
+	$(PYTHON) benchmarks/demo.py
+
+bench: ## The headline (paper) benchmark, then the serving benchmark
+	$(PYTHON) benchmarks/headline.py
+	$(PYTHON) benchmarks/serving.py
+
+serve: ## Start the API (DEEPCOLLIDE_HOST/DEEPCOLLIDE_PORT, default 127.0.0.1:8000)
+	$(PYTHON) -m service
+
+worker: ## Start an RQ worker (needs DEEPCOLLIDE_REDIS_URL)
+	$(PYTHON) -m worker
+
+docker-build: ## Build the CPU image deepcollide:cpu (name via IMAGE)
+	docker build -f docker/Dockerfile -t $(IMAGE):cpu .
+
+docker-build-cuda: ## Build the CUDA image deepcollide:cuda (name via IMAGE)
+	docker build -f docker/Dockerfile.cuda -t $(IMAGE):cuda .
+
+compose-up: ## Build and start redis + api + worker in the background (docker compose)
+	docker compose up --build --detach
+
+compose-down: ## Stop the compose stack (volumes are kept)
+	docker compose down

@@ -1,0 +1,162 @@
+"""`POST /predict`: JSON or `.npy` configurations in, collision flags (and probabilities) out.
+
+Decoding and validation run per request, before the batcher, so one bad request is answered
+422 on its own and never fails a batch shared with others. The `.npy` path exists because
+parsing 20k x 21 JSON numbers costs far more than the forward pass; its answer is JSON too.
+"""
+
+from __future__ import annotations
+
+import io
+import time
+from collections.abc import Mapping
+from functools import partial
+from typing import Literal, cast
+
+import anyio.to_thread
+import numpy as np
+from fastapi import APIRouter, HTTPException, Request
+from fastapi.exceptions import RequestValidationError
+from pydantic import ValidationError
+
+from deepcollide_core.errors import InvalidInput
+from deepcollide_core.predictor import resolve_device
+from service.batcher import MicroBatcher
+from service.deps import ServiceState, StateDep
+from service.errors import input_error
+from service.model_cache import ModelCache
+from service.schemas import (
+    MAX_CONFIGURATIONS_CONTEXT,
+    PredictOptions,
+    PredictRequest,
+    PredictResponse,
+)
+
+NPY_MEDIA_TYPE = "application/x-npy"
+JSON_MEDIA_TYPE = "application/json"
+
+router = APIRouter(tags=["predict"])
+
+
+def _decode_json(body: bytes, cap: int) -> tuple[PredictOptions, np.ndarray]:
+    try:
+        request = PredictRequest.model_validate_json(
+            body, context={MAX_CONFIGURATIONS_CONTEXT: cap}
+        )
+    except ValidationError as exc:
+        raise _located(exc, "body") from None
+    return request, np.asarray(request.configurations, dtype=np.float64)
+
+
+def _decode_npy(
+    body: bytes, query: Mapping[str, str], cap: int
+) -> tuple[PredictOptions, np.ndarray]:
+    try:
+        options = PredictOptions.model_validate(dict(query))
+    except ValidationError as exc:
+        raise _located(exc, "query") from None
+    try:
+        array = np.load(io.BytesIO(body), allow_pickle=False)
+    except (ValueError, OSError, EOFError) as exc:
+        raise input_error(["body"], f"body is not a .npy array: {exc}") from None
+    if not isinstance(array, np.ndarray) or array.dtype.kind != "f" or array.itemsize not in (4, 8):
+        raise input_error(["body"], f"array dtype must be float32 or float64, got {array.dtype}")
+    if array.ndim != 2 or len(array) == 0:
+        raise input_error(
+            ["body"], f"array must have shape (n, dof) with n >= 1, got {array.shape}"
+        )
+    if len(array) > cap:
+        raise input_error(
+            ["body"], f"at most {cap} configurations per request, got {len(array)}", "too_long"
+        )
+    return options, array
+
+
+def _located(exc: ValidationError, where: str) -> Exception:
+    """pydantic's errors with the request part (`body`/`query`) prefixed to each `loc`."""
+    return RequestValidationError(
+        [{**error, "loc": (where, *error["loc"])} for error in exc.errors(include_input=False)]
+    )
+
+
+def _run_batch(cache: ModelCache, model_id: str, device: str, q: np.ndarray) -> np.ndarray:
+    """The batcher's forward pass (worker thread); reloads the model if the LRU dropped it."""
+    return cache.get(model_id, device).predict_proba_validated(q)
+
+
+def _batcher(state: ServiceState, model_id: str, device: str) -> MicroBatcher:
+    settings = state.settings
+
+    def create() -> MicroBatcher:
+        return MicroBatcher(
+            partial(_run_batch, state.cache, model_id, device),
+            executor=state.executor,
+            max_batch_configurations=settings.micro_batch_max_configurations,
+            max_wait_s=settings.max_wait_ms / 1e3,
+            max_queue_requests=settings.batcher_queue_requests,
+            on_batch=partial(state.metrics.observe_batch, model_id, device),
+        )
+
+    return state.batchers.get((model_id, device), create)
+
+
+_OPENAPI = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            JSON_MEDIA_TYPE: {"schema": PredictRequest.model_json_schema()},
+            NPY_MEDIA_TYPE: {
+                "schema": {"type": "string", "format": "binary"},
+                "description": "np.save bytes of an (n, dof) float32/float64 array; "
+                "model_id, device, threshold, return_probabilities as query parameters",
+            },
+        },
+    }
+}
+
+
+@router.post("/predict", response_model=PredictResponse, openapi_extra=_OPENAPI)
+async def predict(request: Request, state: StateDep) -> PredictResponse:
+    """Collision flags for a batch of configurations (radians, robot-major)."""
+    started = time.perf_counter()
+    settings = state.settings
+    media_type = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    body = await request.body()
+    cap = settings.max_batch_configurations
+    if media_type == NPY_MEDIA_TYPE:
+        options, q = await anyio.to_thread.run_sync(_decode_npy, body, request.query_params, cap)
+        where = "query"
+    elif media_type == JSON_MEDIA_TYPE:
+        if request.query_params:
+            name = next(iter(request.query_params))
+            raise input_error(
+                ["query", name], "query parameters go in the JSON body", "extra_forbidden"
+            )
+        options, q = await anyio.to_thread.run_sync(_decode_json, body, cap)
+        where = "body"
+    else:
+        raise HTTPException(
+            415, f"Content-Type must be {JSON_MEDIA_TYPE} or {NPY_MEDIA_TYPE}, got {media_type!r}"
+        )
+    try:
+        device = resolve_device(options.device or settings.device)
+    except InvalidInput as exc:
+        raise input_error([where, "device"], str(exc)) from None
+    predictor = await state.cache.aget(options.model_id, device)
+    try:
+        validated = await anyio.to_thread.run_sync(predictor.validate, q)
+    except InvalidInput as exc:
+        raise input_error(
+            ["body"] if where == "query" else ["body", "configurations"], str(exc)
+        ) from None
+    result = await _batcher(state, options.model_id, device).submit(validated)
+    probability = result.values
+    latency_s = time.perf_counter() - started
+    state.metrics.observe_request(options.model_id, device, len(q), result.queue_wait_s, latency_s)
+    return PredictResponse(
+        model_id=options.model_id,
+        device=cast(Literal["cpu", "cuda"], device),
+        collision=(probability >= options.threshold).tolist(),
+        probability=probability.tolist() if options.return_probabilities else None,
+        latency_ms=round(latency_s * 1e3, 4),
+    )

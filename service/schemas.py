@@ -1,0 +1,118 @@
+"""HTTP request and response models.
+
+Requests are strict: unknown fields are rejected, floats must be finite JSON numbers (no `NaN`,
+no `1e309`, no `"1.0"` strings, no booleans). The training body is core's `TrainingRequest`
+itself, so the CLI, the worker and the API accept exactly the same document.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator
+from pydantic_core import PydanticCustomError
+
+from deepcollide_core.scene import FiniteFloat, Scene
+
+Device = Literal["cpu", "cuda", "auto"]
+MAX_CONFIGURATIONS_CONTEXT = "max_configurations"
+"""Validation-context key carrying the service's per-request configuration cap."""
+
+
+class PredictOptions(BaseModel):
+    """Everything of a predict request except the configurations.
+
+    Lax on purpose: the binary path reads these from query parameters, which are strings
+    (`threshold=0.5`); the JSON body uses the strict subclass below.
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    model_id: Annotated[str, Field(min_length=1, max_length=64)]
+    device: Device | None = None
+    """`None`: the service's default device."""
+    threshold: Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)] = 0.5
+    """A configuration collides when P(collision) >= threshold."""
+    return_probabilities: bool = False
+
+
+class PredictRequest(PredictOptions):
+    """`POST /predict` JSON body: options plus `configurations`, (n, dof) radians."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
+
+    configurations: Annotated[list[list[FiniteFloat]], Field(min_length=1)]
+
+    @field_validator("configurations")
+    @classmethod
+    def _rectangular_and_capped(cls, rows: list[list[float]], info: ValidationInfo) -> Any:
+        cap = (info.context or {}).get(MAX_CONFIGURATIONS_CONTEXT)
+        if cap is not None and len(rows) > cap:
+            raise PydanticCustomError(
+                "too_long",
+                "at most {cap} configurations per request, got {n}",
+                {"cap": cap, "n": len(rows)},
+            )
+        width = len(rows[0])
+        for index, row in enumerate(rows):
+            if len(row) != width:
+                raise PydanticCustomError(
+                    "ragged_configurations",
+                    "configuration {index} has {got} values, configuration 0 has {want}",
+                    {"index": index, "got": len(row), "want": width},
+                )
+        return rows
+
+
+class PredictResponse(BaseModel):
+    model_id: str
+    device: Literal["cpu", "cuda"]
+    collision: list[bool]
+    probability: list[float] | None
+    latency_ms: float
+    """Server time from body received to answer ready (excludes network and encoding)."""
+
+
+class SceneCreated(BaseModel):
+    scene_id: str
+    job_id: str
+    model_id: str
+    """Reserved at once (content hash of the request); `GET /models/{id}` answers once done."""
+
+
+class JointLimits(BaseModel):
+    lower: list[float]
+    upper: list[float]
+
+
+class SceneOut(BaseModel):
+    scene_id: str
+    scene: Scene
+    """The explicit scene: a generated one comes back with every pose expanded."""
+    dof: int
+    joint_limits: JointLimits
+    """Radians, robot-major, as predict's configurations are."""
+
+
+class ModelMetrics(BaseModel):
+    model_id: str
+    evaluation: dict[str, Any] | None
+    """The manifest's evaluation block, measured at training time."""
+    serving: dict[str, Any]
+    """Live counts and latency percentiles (ms, null before traffic) of this process."""
+
+
+class ModelDeleted(BaseModel):
+    model_id: str
+    deleted: Literal[True] = True
+
+
+class Health(BaseModel):
+    status: Literal["ok"] = "ok"
+
+
+class Readiness(BaseModel):
+    status: Literal["ready", "not ready"]
+    checks: dict[str, bool]
+    detail: str | None = None
+    """Which checks fail (503 only)."""

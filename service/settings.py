@@ -1,0 +1,93 @@
+"""Service settings: every limit the API enforces, read once from `DEEPCOLLIDE_*` variables.
+
+`ServiceSettings()` reads the environment; tests build `ServiceSettings(...)` with tiny limits
+and pass it to `create_app`, so nothing here is read at import time.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, SecretStr, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+PLACEHOLDER_KEYS = frozenset(
+    {"changeme", "change-me", "changethis", "secret", "password", "apikey"}
+)
+"""API keys copied from a template; refused outside `env=dev`."""
+
+MiB = 1024 * 1024
+
+
+class ServiceSettings(BaseSettings):
+    """Process-edge configuration of the HTTP service."""
+
+    model_config = SettingsConfigDict(
+        env_prefix="DEEPCOLLIDE_",
+        env_ignore_empty=True,
+        extra="ignore",
+        frozen=True,
+        hide_input_in_errors=True,  # errors must never print the API key
+    )
+
+    env: Literal["dev", "prod"] = "prod"
+    """`dev` allows a placeholder API key; anything deployed runs as `prod`."""
+    registry: Path = Path("registry")
+    """Directory of the model/scene registry, shared with the workers."""
+    redis_url: str | None = None
+    """When set, training jobs go through RQ on this Redis; unset, they run in-process."""
+    queue: str = Field(default="deepcollide", pattern=r"^[A-Za-z0-9_.-]{1,64}$")
+    """RQ queue that training jobs are enqueued on (workers listen on the same name)."""
+    host: str = "127.0.0.1"
+    """Bind address of `python -m service`; loopback unless deliberately exposed."""
+    port: int = Field(default=8000, ge=1, le=65_535)
+    graceful_shutdown_s: int = Field(default=10, ge=1, le=300)
+    """How long uvicorn lets in-flight requests finish after SIGTERM."""
+    device: Literal["cpu", "cuda", "auto"] = "cpu"
+    """Device for predictions that do not name one."""
+    api_key: SecretStr | None = None
+    """When set, `POST /scenes` and `DELETE /models/{id}` need this value in `X-API-Key`."""
+
+    max_body_bytes: int = Field(default=8 * MiB, ge=1024)
+    """Request bodies above this are answered 413 before parsing: the binary predict path
+    carries 20k x 21 float64 ~ 3.4 MB, so 8 MiB leaves room without inviting memory abuse."""
+    max_batch_configurations: int = Field(default=100_000, ge=1)
+    """Configurations one predict request may carry (422 above): bounds per-request memory."""
+    micro_batch_max_configurations: int = Field(default=32_768, ge=1)
+    """The micro-batcher stops coalescing once a batch holds this many configurations
+    (a larger single request still runs, alone): bounds one forward pass's memory and time."""
+    max_wait_ms: float = Field(default=2.0, ge=0.0, le=1000.0)
+    """How long the first request of a batch waits for others to join: the latency paid
+    for throughput under concurrency."""
+    batcher_queue_requests: int = Field(default=1024, ge=1)
+    """Requests waiting per (model, device) batcher; beyond it predict answers 503 with
+    Retry-After instead of queueing without bound."""
+    compute_threads: int = Field(default=2, ge=1, le=64)
+    """Threads running forward passes (torch parallelises inside each); two let a CPU and a
+    CUDA batch run at once."""
+    model_cache_size: int = Field(default=8, ge=1)
+    """Loaded (model, device) predictors kept in memory, least recently used evicted."""
+    max_queued_jobs: int = Field(default=16, ge=1)
+    """Training jobs waiting to run; `POST /scenes` answers 429 beyond it."""
+    max_train_samples: int = Field(default=200_000, ge=10)
+    """Labelled configurations (train + test) one HTTP training request may ask for: a bigger
+    dataset takes hours of PyBullet time and belongs to the CLI or a planned batch run."""
+    retry_after_s: int = Field(default=1, ge=1, le=3600)
+    """Value of `Retry-After` on 429/503 answers."""
+    serving_latency_window: int = Field(default=10_000, ge=100)
+    """Latest request latencies kept per (model, device) for the p50/p95/p99 reported by
+    `GET /models/{id}/metrics`."""
+
+    @model_validator(mode="after")
+    def _refuse_placeholder_key(self) -> ServiceSettings:
+        if (
+            self.env != "dev"
+            and self.api_key is not None
+            and self.api_key.get_secret_value().strip().lower() in PLACEHOLDER_KEYS
+        ):
+            raise ValueError(
+                "DEEPCOLLIDE_API_KEY is a placeholder value; set a real secret "
+                "(or DEEPCOLLIDE_ENV=dev for local experiments)"
+            )
+        return self

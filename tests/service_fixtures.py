@@ -1,0 +1,84 @@
+"""Shared by the API and client tests: a tiny trained model, apps with chosen settings, Redis.
+
+Redis tests of the service use database 12 (flushed before and after), apart from the worker
+tests' database 7, so both suites can run at the same time.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import pytest
+from fastapi.testclient import TestClient
+from redis import Redis
+from redis.exceptions import ConnectionError as RedisConnectionError
+
+from deepcollide_core.pipeline import run_training
+from deepcollide_core.registry import Registry
+from deepcollide_core.spec import TrainingRequest
+from service.app import create_app
+from service.settings import ServiceSettings
+from tests.helpers import one_arm_scene
+
+SERVICE_REDIS_URL = "redis://127.0.0.1:6379/12"
+DEAD_REDIS_URL = "redis://127.0.0.1:1/0"
+"""Nothing listens on port 1: every connection is refused at once."""
+API_KEY = "test-key-7f3a9c"
+
+
+def tiny_request(train: int = 200, test: int = 100, seed: int = 0) -> TrainingRequest:
+    """1 arm at the origin, 2 obstacles, a 32-wide net trained one epoch: seconds."""
+    return TrainingRequest.model_validate(
+        {
+            "scene": one_arm_scene().model_dump(),
+            "dataset": {"train": train, "test": test, "seed": seed},
+            "model": {
+                "kind": "deepcollide",
+                "params": {"epochs": 1, "hidden": 32, "frequencies": 2},
+            },
+        }
+    )
+
+
+def train_tiny_model(root: Path) -> str:
+    """Label, train and publish `tiny_request()` into a registry at `root`; its model id."""
+    return run_training(tiny_request(), Registry(root))
+
+
+def settings_for(root: Path, **overrides: Any) -> ServiceSettings:
+    """Settings for a test app: explicit registry, no Redis unless asked, no environment."""
+    values: dict[str, Any] = {"registry": root, "redis_url": None, "api_key": None}
+    return ServiceSettings(**(values | overrides))
+
+
+@contextmanager
+def serve(settings: ServiceSettings) -> Iterator[TestClient]:
+    """A TestClient with the app's lifespan running (startup on enter, shutdown on exit)."""
+    with TestClient(create_app(settings)) as client:
+        yield client
+
+
+def clear_deepcollide_environment(monkeypatch: pytest.MonkeyPatch) -> None:
+    for name in list(os.environ):
+        if name.startswith("DEEPCOLLIDE_"):
+            monkeypatch.delenv(name)
+
+
+@contextmanager
+def flushed_service_redis() -> Iterator[Redis]:
+    """Database 12, flushed before and after; skips when no Redis runs here."""
+    client = Redis.from_url(SERVICE_REDIS_URL, socket_connect_timeout=1.0)
+    try:
+        client.ping()
+    except RedisConnectionError:
+        pytest.skip(f"no Redis server at {SERVICE_REDIS_URL}")
+    client.flushdb()
+    try:
+        yield client
+    finally:
+        client.flushdb()
+        client.close()

@@ -1,0 +1,277 @@
+"""The micro-batcher with a real numpy function: coalescing, splitting, bounds, failures."""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+import time
+from collections.abc import Callable, Coroutine
+from concurrent.futures import ThreadPoolExecutor
+from typing import TypeVar
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from service.batcher import BatcherClosed, BatcherFull, BatcherPool, MicroBatcher
+
+T = TypeVar("T")
+
+
+def score(q: np.ndarray) -> np.ndarray:
+    """Row-wise and elementwise (no BLAS: bitwise equal whatever the batch), order-sensitive."""
+    return np.tanh(q[:, 0] - 2.0 * q[:, 1] + 0.5 * q[:, 2])
+
+
+class Recorder:
+    """Wraps `score`, remembering each batch's size (called from the worker thread)."""
+
+    def __init__(self, gate: threading.Event | None = None) -> None:
+        self.sizes: list[int] = []
+        self.gate = gate
+
+    def __call__(self, q: np.ndarray) -> np.ndarray:
+        if self.gate is not None:
+            assert self.gate.wait(10), "test gate never opened"
+        self.sizes.append(len(q))
+        return score(q)
+
+
+def run(main: Callable[[ThreadPoolExecutor], Coroutine[None, None, T]]) -> T:
+    with ThreadPoolExecutor(1) as executor:
+        return asyncio.run(main(executor))
+
+
+def rows(n: int, seed: int) -> np.ndarray:
+    return np.random.default_rng(seed).normal(size=(n, 3)).astype(np.float32)
+
+
+def test_concurrent_requests_share_one_pass_and_get_their_own_rows() -> None:
+    recorder = Recorder()
+    observed: list[tuple[int, int]] = []
+    inputs = [rows(n, seed) for seed, n in enumerate([1, 4, 2, 7, 3])]
+
+    async def main(executor: ThreadPoolExecutor) -> list[np.ndarray]:
+        batcher = MicroBatcher(
+            recorder,
+            executor=executor,
+            max_batch_configurations=1000,
+            max_wait_s=0.2,
+            max_queue_requests=100,
+            on_batch=lambda requests, configs, _s: observed.append((requests, configs)),
+        )
+        results = await asyncio.gather(*(batcher.submit(q) for q in inputs))
+        await batcher.close()
+        assert all(r.batch_requests == 5 for r in results)
+        return [r.values for r in results]
+
+    answers = run(main)
+    assert recorder.sizes == [17]
+    assert observed == [(5, 17)]
+    for q, answer in zip(inputs, answers, strict=True):
+        np.testing.assert_array_equal(answer, score(q))
+
+
+def test_batches_stop_at_the_configuration_cap_and_big_requests_run_alone() -> None:
+    recorder = Recorder()
+    inputs = [rows(3, 0), rows(3, 1), rows(3, 2), rows(10, 3), rows(3, 4)]
+
+    async def main(executor: ThreadPoolExecutor) -> list[np.ndarray]:
+        batcher = MicroBatcher(
+            recorder,
+            executor=executor,
+            max_batch_configurations=7,
+            max_wait_s=0.2,
+            max_queue_requests=100,
+        )
+        results = await asyncio.gather(*(batcher.submit(q) for q in inputs))
+        await batcher.close()
+        return [r.values for r in results]
+
+    answers = run(main)
+    assert recorder.sizes == [6, 3, 10, 3]
+    for q, answer in zip(inputs, answers, strict=True):
+        np.testing.assert_array_equal(answer, score(q))
+
+
+def test_a_full_batch_does_not_wait_for_the_deadline() -> None:
+    async def main(executor: ThreadPoolExecutor) -> float:
+        batcher = MicroBatcher(
+            score,
+            executor=executor,
+            max_batch_configurations=4,
+            max_wait_s=30.0,
+            max_queue_requests=10,
+        )
+        started = time.perf_counter()
+        await batcher.submit(rows(4, 0))
+        elapsed = time.perf_counter() - started
+        await batcher.close()
+        return elapsed
+
+    assert run(main) < 5.0
+
+
+def test_a_full_queue_is_refused_and_later_requests_succeed() -> None:
+    gate = threading.Event()
+    recorder = Recorder(gate)
+
+    async def main(executor: ThreadPoolExecutor) -> None:
+        batcher = MicroBatcher(
+            recorder,
+            executor=executor,
+            max_batch_configurations=1,
+            max_wait_s=0.0,
+            max_queue_requests=2,
+        )
+        first = asyncio.ensure_future(batcher.submit(rows(1, 0)))
+        await asyncio.sleep(0)  # let it enqueue
+        while batcher.queued:  # the first request leaves the queue and blocks at the gate
+            await asyncio.sleep(0.001)
+        waiting = [asyncio.ensure_future(batcher.submit(rows(1, i))) for i in (1, 2)]
+        await asyncio.sleep(0.01)
+        assert batcher.queued == 2
+        with pytest.raises(BatcherFull):
+            await batcher.submit(rows(1, 3))
+        gate.set()
+        await asyncio.gather(first, *waiting)
+        again = await batcher.submit(rows(1, 4))
+        np.testing.assert_array_equal(again.values, score(rows(1, 4)))
+        await batcher.close()
+
+    run(main)
+    assert recorder.sizes == [1, 1, 1, 1]
+
+
+def test_a_failing_pass_fails_only_its_own_batch() -> None:
+    calls: list[int] = []
+
+    def flaky(q: np.ndarray) -> np.ndarray:
+        calls.append(len(q))
+        if len(calls) == 1:
+            raise RuntimeError("device fell over")
+        return score(q)
+
+    async def main(executor: ThreadPoolExecutor) -> None:
+        batcher = MicroBatcher(
+            flaky,
+            executor=executor,
+            max_batch_configurations=100,
+            max_wait_s=0.05,
+            max_queue_requests=10,
+        )
+        failed = await asyncio.gather(
+            batcher.submit(rows(2, 0)), batcher.submit(rows(2, 1)), return_exceptions=True
+        )
+        assert all(isinstance(f, RuntimeError) for f in failed)
+        ok = await batcher.submit(rows(2, 2))
+        np.testing.assert_array_equal(ok.values, score(rows(2, 2)))
+        await batcher.close()
+
+    run(main)
+    assert calls == [4, 2]
+
+
+def test_close_finishes_queued_requests_then_refuses() -> None:
+    async def main(executor: ThreadPoolExecutor) -> None:
+        batcher = MicroBatcher(
+            score,
+            executor=executor,
+            max_batch_configurations=2,
+            max_wait_s=10.0,
+            max_queue_requests=10,
+        )
+        pending = [asyncio.ensure_future(batcher.submit(rows(1, i))) for i in range(5)]
+        await asyncio.sleep(0)
+        await batcher.close()
+        for i, task in enumerate(pending):
+            np.testing.assert_array_equal(task.result().values, score(rows(1, i)))
+        with pytest.raises(BatcherClosed):
+            await batcher.submit(rows(1, 0))
+
+    run(main)
+
+
+def test_a_caller_that_goes_away_does_not_disturb_the_others() -> None:
+    async def main(executor: ThreadPoolExecutor) -> None:
+        batcher = MicroBatcher(
+            score,
+            executor=executor,
+            max_batch_configurations=100,
+            max_wait_s=0.05,
+            max_queue_requests=10,
+        )
+        leaving = asyncio.ensure_future(batcher.submit(rows(3, 0)))
+        staying = asyncio.ensure_future(batcher.submit(rows(2, 1)))
+        await asyncio.sleep(0)
+        leaving.cancel()
+        result = await staying
+        np.testing.assert_array_equal(result.values, score(rows(2, 1)))
+        await batcher.close()
+
+    run(main)
+
+
+def test_pool_creates_once_per_key_and_removes_by_predicate() -> None:
+    async def main(executor: ThreadPoolExecutor) -> None:
+        pool = BatcherPool()
+        created: list[str] = []
+
+        def factory(name: str) -> Callable[[], MicroBatcher]:
+            def make() -> MicroBatcher:
+                created.append(name)
+                return MicroBatcher(
+                    score,
+                    executor=executor,
+                    max_batch_configurations=10,
+                    max_wait_s=0.0,
+                    max_queue_requests=10,
+                )
+
+            return make
+
+        a = pool.get(("m-a", "cpu"), factory("a"))
+        assert pool.get(("m-a", "cpu"), factory("again")) is a
+        b = pool.get(("m-b", "cpu"), factory("b"))
+        await pool.remove(lambda key: isinstance(key, tuple) and key[0] == "m-a")
+        with pytest.raises(BatcherClosed):
+            await a.submit(rows(1, 0))
+        assert (await b.submit(rows(1, 0))).values.shape == (1,)
+        await pool.close()
+        assert created == ["a", "b"]
+
+    run(main)
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    sizes=st.lists(st.integers(1, 9), min_size=1, max_size=12),
+    delays=st.lists(st.sampled_from([0.0, 0.0, 0.001, 0.003]), min_size=12, max_size=12),
+    cap=st.integers(1, 20),
+)
+def test_any_arrival_order_answers_each_request_with_its_own_rows(
+    sizes: list[int], delays: list[float], cap: int
+) -> None:
+    inputs = [rows(n, seed) for seed, n in enumerate(sizes)]
+
+    async def main(executor: ThreadPoolExecutor) -> list[np.ndarray]:
+        batcher = MicroBatcher(
+            score,
+            executor=executor,
+            max_batch_configurations=cap,
+            max_wait_s=0.002,
+            max_queue_requests=100,
+        )
+
+        async def one(q: np.ndarray, delay: float) -> np.ndarray:
+            await asyncio.sleep(delay)
+            return (await batcher.submit(q)).values
+
+        answers = await asyncio.gather(*(one(q, d) for q, d in zip(inputs, delays, strict=False)))
+        await batcher.close()
+        return list(answers)
+
+    for q, answer in zip(inputs, run(main), strict=True):
+        assert answer.shape == (len(q),)
+        np.testing.assert_array_equal(answer, score(q))
