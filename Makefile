@@ -21,7 +21,7 @@ PYTEST_ARGS ?=
 IMAGE ?= deepcollide
 
 .PHONY: help install lint format test test-fast demo bench serve worker \
-	docker-build docker-build-cuda compose-up compose-down
+	docker-build docker-build-cuda compose-up compose-down figures
 
 help: ## List the targets
 	@awk 'BEGIN {FS = ":.*## "} /^[a-z][a-z-]*:.*## / {printf "  %-18s %s\n", $$1, $$2}' \
@@ -58,6 +58,10 @@ demo: install ## API + worker, train a small scene through HTTP, print predictio
 bench: ## The headline (paper) benchmark, then the serving benchmark
 	$(PYTHON) benchmarks/headline.py
 	$(PYTHON) benchmarks/serving.py
+
+figures: ## Regenerate docs/figures/scene.png (the paper's seed-0 21-DoF scene, TinyRenderer)
+	$(BIN)/deepcollide scene generate --robots 3 --obstacles 25 --seed 0 --out docs/figures/scene-seed0.json
+	$(BIN)/deepcollide render docs/figures/scene-seed0.json --out docs/figures/scene.png --width 800 --height 500
 
 serve: ## Start the API (DEEPCOLLIDE_HOST/DEEPCOLLIDE_PORT, default 127.0.0.1:8000)
 	$(PYTHON) -m service

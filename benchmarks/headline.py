@@ -83,12 +83,21 @@ def run_seed(seed: int, names: list[str], train: int, test: int) -> dict[str, di
     for name in names:
         request = request_for(seed, MODELS[name], train, test)
         fit = fit_model(
-            request.model, kinematics, fit_part.q, fit_part.y, validation.q, validation.y
+            request.model,
+            kinematics,
+            fit_part.q,
+            fit_part.y,
+            validation.q,
+            validation.y,
+            terms_train=fit_part.terms,
+            terms_val=validation.terms,
+            term_names=fit_part.term_names,
         )
-        results[name] = evaluate(fit.model, labelled["test"], pybullet_seconds, fit.train_seconds)
+        results[name] = evaluate(
+            fit.model, labelled["test"], validation, pybullet_seconds, fit.train_seconds
+        )
         print(
-            f"  {name}: accuracy {results[name]['accuracy']:.4f}, "
-            f"train {fit.train_seconds:.0f} s",
+            f"  {name}: accuracy {results[name]['accuracy']:.4f}, train {fit.train_seconds:.0f} s",
             flush=True,
         )
     return results

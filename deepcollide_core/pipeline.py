@@ -21,6 +21,7 @@ import torch
 from pydantic import Field
 
 import deepcollide_core
+from deepcollide_core.calibration import DEFAULT_THRESHOLD, calibrate
 from deepcollide_core.dataset import Dataset
 from deepcollide_core.evaluation import confusion, predict_proba, time_inference
 from deepcollide_core.kinematics import SceneKinematics
@@ -140,32 +141,52 @@ def _finite_or_none(value: float) -> float | None:
 
 
 def evaluate(
-    model: torch.nn.Module, test: Dataset, pybullet_seconds: float, train_seconds: float
+    model: torch.nn.Module,
+    test: Dataset | None,
+    validation: Dataset,
+    pybullet_seconds: float,
+    train_seconds: float,
 ) -> dict[str, Any]:
-    """The `evaluation` block of DESIGN.md's metrics, plus the operating details."""
+    """The `evaluation` block of DESIGN.md's metrics, plus operating points and timings.
+
+    Thresholds and the verify band are chosen on `validation`; `test` is only scored.
+    """
+    val_probabilities = predict_proba(model, validation.q, device="cpu")
+    val_matrix = confusion(validation.y, val_probabilities >= DEFAULT_THRESHOLD)
+    evaluation: dict[str, Any] = {
+        "validation_accuracy": _finite_or_none(val_matrix.accuracy),
+        "validation_size": len(validation),
+        "train_seconds": train_seconds,
+        "pybullet_seconds_per_config": pybullet_seconds,
+    }
+    if test is None or not len(test):
+        evaluation.update(calibrate(val_probabilities, validation.y, None, None))
+        return evaluation
     probabilities = predict_proba(model, test.q, device="cpu")
-    matrix = confusion(test.y, probabilities > 0.5)
+    matrix = confusion(test.y, probabilities >= DEFAULT_THRESHOLD)
     timings: dict[str, Any] = {"cpu": time_inference(model, test.q, device="cpu")}
     if torch.cuda.is_available():
         timings["cuda"] = time_inference(model, test.q, device="cuda")
     rate = test.collision_rate
-    return {
-        "accuracy": _finite_or_none(matrix.accuracy),
-        "tpr": _finite_or_none(matrix.tpr),
-        "tnr": _finite_or_none(matrix.tnr),
-        "balanced_accuracy": _finite_or_none(matrix.balanced_accuracy),
-        "confusion": matrix.to_dict(),
-        "test_collision_rate": rate,
-        "majority_accuracy": max(rate, 1 - rate),
-        "test_size": len(test),
-        "train_seconds": train_seconds,
-        "inference_seconds_per_config": {
-            "cpu": timings["cpu"].seconds_per_config,
-            "cuda": timings["cuda"].seconds_per_config if "cuda" in timings else None,
-        },
-        "inference_timing": {k: dataclasses.asdict(v) for k, v in timings.items()},
-        "pybullet_seconds_per_config": pybullet_seconds,
-    }
+    evaluation.update(
+        {
+            "accuracy": _finite_or_none(matrix.accuracy),
+            "tpr": _finite_or_none(matrix.tpr),
+            "tnr": _finite_or_none(matrix.tnr),
+            "balanced_accuracy": _finite_or_none(matrix.balanced_accuracy),
+            "confusion": matrix.to_dict(),
+            "test_collision_rate": rate,
+            "majority_accuracy": max(rate, 1 - rate),
+            "test_size": len(test),
+            "inference_seconds_per_config": {
+                "cpu": timings["cpu"].seconds_per_config,
+                "cuda": timings["cuda"].seconds_per_config if "cuda" in timings else None,
+            },
+            "inference_timing": {k: dataclasses.asdict(v) for k, v in timings.items()},
+        }
+    )
+    evaluation.update(calibrate(val_probabilities, validation.y, probabilities, test.y))
+    return evaluation
 
 
 def run_training(
@@ -197,15 +218,15 @@ def run_training(
         train.y,
         validation.q,
         validation.y,
+        terms_train=train.terms,
+        terms_val=validation.terms,
+        term_names=train.term_names,
         progress=lambda fraction: _report(progress, "training", fraction),
     )
     _report(progress, "evaluating", 0.0)
     test = labelled.get("test")
-    evaluation = (
-        evaluate(fit.model, test, pybullet_seconds, fit.train_seconds) if test is not None else {}
-    )
+    evaluation = evaluate(fit.model, test, validation, pybullet_seconds, fit.train_seconds)
     evaluation["train_size"] = len(train)
-    evaluation["validation_size"] = len(validation)
     _report(progress, "publishing", 0.97)
     tensors, model_config = export_model(fit.model)
     manifest = {

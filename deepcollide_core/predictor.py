@@ -7,14 +7,19 @@ the same clear errors: wrong shape, non-finite values and out-of-limit joints ra
 
 from __future__ import annotations
 
+import threading
+from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
 import torch
 
+from deepcollide_core.calibration import DEFAULT_THRESHOLD
 from deepcollide_core.errors import IncompatibleModel, InvalidInput
 from deepcollide_core.models import CollisionModel, import_model
 from deepcollide_core.registry import Registry
+from deepcollide_core.scene import Scene
+from deepcollide_core.simulation import CollisionWorld, LabelOptions
 
 Device = Literal["cpu", "cuda", "auto"]
 LIMIT_TOLERANCE = 1e-6
@@ -34,15 +39,37 @@ def resolve_device(requested: str) -> str:
     raise InvalidInput(f"device must be one of cpu, cuda, auto; got {requested!r}")
 
 
+@dataclass(frozen=True)
+class Answer:
+    """Collision flags for a batch, with the probabilities and which rows PyBullet checked."""
+
+    collision: np.ndarray  # (n,) bool
+    probability: np.ndarray  # (n,) float32, the model's P(collision)
+    verified: np.ndarray  # (n,) bool, rows whose answer is PyBullet's exact label
+    threshold: float
+
+
 class Predictor:
-    """A model on one device, with the joint limits it was trained for."""
+    """A model on one device, with the joint limits and operating points it was trained for.
+
+    `scene` enables verified mode: configurations whose probability falls in the model's
+    uncertain band (chosen on validation) are re-checked by a PyBullet world of that scene.
+    """
 
     def __init__(
-        self, model_id: str, model: CollisionModel, manifest: dict[str, Any], device: str
+        self,
+        model_id: str,
+        model: CollisionModel,
+        manifest: dict[str, Any],
+        device: str,
+        scene: Scene | None = None,
     ) -> None:
         self.model_id = model_id
         self.manifest = manifest
         self.device = device
+        self.scene = scene
+        self._world: CollisionWorld | None = None
+        self._world_lock = threading.Lock()
         self.model = model.to(device).eval()
         limits = manifest["joint_limits"]
         self.lower = np.asarray(limits["lower"], dtype=np.float64)
@@ -55,7 +82,31 @@ class Predictor:
     def load(cls, registry: Registry, model_id: str, device: str = "cpu") -> Predictor:
         tensors, manifest = registry.load_model(model_id)
         model = import_model(tensors, manifest["model_config"])
-        return cls(model_id, model, manifest, resolve_device(device))
+        scene = registry.get_scene(manifest["scene_id"])
+        return cls(model_id, model, manifest, resolve_device(device), scene)
+
+    @property
+    def operating_points(self) -> list[dict[str, Any]]:
+        return list(self.manifest.get("evaluation", {}).get("operating_points", []))
+
+    @property
+    def verification_band(self) -> dict[str, Any] | None:
+        band = self.manifest.get("evaluation", {}).get("verification_band")
+        return dict(band) if band else None
+
+    def threshold_for(self, safety: float | None, threshold: float | None) -> float:
+        """The decision threshold of a request: a stored safety level, a raw value, or 0.5."""
+        if safety is not None and threshold is not None:
+            raise InvalidInput("give either safety or threshold, not both")
+        if safety is None:
+            return DEFAULT_THRESHOLD if threshold is None else threshold
+        for point in self.operating_points:
+            if abs(point["target_tpr"] - safety) < 1e-9:
+                return float(point["threshold"])
+        stored = [point["target_tpr"] for point in self.operating_points]
+        raise InvalidInput(
+            f"safety {safety} is not a stored operating point; choose one of {stored}"
+        )
 
     def validate(self, q: Any) -> np.ndarray:
         """`q` as a float32 (n, dof) array, or `InvalidInput` saying what is wrong and where."""
@@ -89,3 +140,38 @@ class Predictor:
         with torch.inference_mode():
             tensor = torch.from_numpy(np.ascontiguousarray(q, dtype=np.float32)).to(self.device)
             return torch.sigmoid(self.model(tensor)).float().cpu().numpy()
+
+    def answer(
+        self, q: np.ndarray, probability: np.ndarray, threshold: float, verify: bool = False
+    ) -> Answer:
+        """Threshold the probabilities; with `verify`, replace the uncertain band by PyBullet."""
+        collision = probability >= threshold
+        verified = np.zeros(len(probability), dtype=bool)
+        if verify:
+            band = self.verification_band
+            if band is None or self.scene is None:
+                raise InvalidInput(f"model {self.model_id} has no verification band or scene")
+            verified = (probability >= band["lower"]) & (probability <= band["upper"])
+            if verified.any():
+                collision = collision.copy()
+                collision[verified] = self.exact_labels(q[verified])
+        return Answer(collision, probability, verified, threshold)
+
+    def exact_labels(self, q: np.ndarray) -> np.ndarray:
+        """PyBullet's labels (the model's own label rule) for rows of `q`; one world, locked."""
+        with self._world_lock:
+            if self._world is None:
+                assert self.scene is not None
+                dataset = self.manifest.get("request", {}).get("dataset", {})
+                options = LabelOptions(
+                    bool(dataset.get("self_collision", False)), bool(dataset.get("floor", False))
+                )
+                self._world = CollisionWorld(self.scene, options)
+            return self._world.label(np.asarray(q, dtype=np.float64)).collision.astype(bool)
+
+    def close(self) -> None:
+        """Release the PyBullet world of verified mode, if one was opened."""
+        with self._world_lock:
+            if self._world is not None:
+                self._world.close()
+                self._world = None

@@ -81,6 +81,12 @@ class ServiceMetrics:
             labels,
             registry=self.registry,
         )
+        self.verified_configurations = Counter(
+            "deepcollide_verified_configurations",
+            "Configurations re-checked by PyBullet in verify mode",
+            labels,
+            registry=self.registry,
+        )
         self.http_requests = Counter(
             "deepcollide_http_requests",
             "HTTP responses by route template and status code",
@@ -93,6 +99,7 @@ class ServiceMetrics:
         )
         self._requests: dict[tuple[str, str], int] = defaultdict(int)
         self._configurations: dict[tuple[str, str], int] = defaultdict(int)
+        self._verified: dict[tuple[str, str], int] = defaultdict(int)
 
     def observe_batch(
         self, model_id: str, device: str, requests: int, configurations: int, compute_s: float
@@ -103,10 +110,18 @@ class ServiceMetrics:
         self.compute_seconds.labels(model_id, device).observe(compute_s)
 
     def observe_request(
-        self, model_id: str, device: str, configurations: int, queue_wait_s: float, latency_s: float
+        self,
+        model_id: str,
+        device: str,
+        configurations: int,
+        queue_wait_s: float,
+        latency_s: float,
+        verified: int = 0,
     ) -> None:
-        """One answered predict request."""
+        """One answered predict request (`verified`: rows PyBullet re-checked)."""
         self.request_seconds.labels(model_id, device).observe(latency_s)
+        self.verified_configurations.labels(model_id, device).inc(verified)
+        self._verified[(model_id, device)] += verified
         self.queue_wait_seconds.labels(model_id, device).observe(queue_wait_s)
         self.predicted_configurations.labels(model_id, device).inc(configurations)
         key = (model_id, device)
@@ -121,6 +136,7 @@ class ServiceMetrics:
             device: {
                 "requests": self._requests[(model_id, device)],
                 "configurations": self._configurations[(model_id, device)],
+                "verified_configurations": self._verified[(model_id, device)],
                 "latency_ms": _percentiles(list(self._latencies_ms[(model_id, device)])),
             }
             for _, device in sorted(keys)
@@ -129,6 +145,7 @@ class ServiceMetrics:
         return {
             "requests": sum(self._requests[key] for key in keys),
             "configurations": sum(self._configurations[key] for key in keys),
+            "verified_configurations": sum(self._verified[key] for key in keys),
             "latency_ms": _percentiles(every),
             "by_device": by_device,
         }

@@ -58,7 +58,7 @@ class ModelCache:
                 self._entries[key] = predictor
                 self._loading.pop(key, None)
                 while len(self._entries) > self._capacity:
-                    self._entries.popitem(last=False)
+                    self._entries.popitem(last=False)[1].close()  # frees its PyBullet world
             return predictor
 
     async def aget(self, model_id: str, device: str) -> Predictor:
@@ -72,7 +72,7 @@ class ModelCache:
         """Forget every device's predictor of a model (it was deleted)."""
         with self._lock:
             for key in [key for key in self._entries if key[0] == model_id]:
-                del self._entries[key]
+                self._entries.pop(key).close()
 
     def __len__(self) -> int:
         with self._lock:

@@ -31,8 +31,12 @@ class PredictOptions(BaseModel):
     model_id: Annotated[str, Field(min_length=1, max_length=64)]
     device: Device | None = None
     """`None`: the service's default device."""
-    threshold: Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)] = 0.5
-    """A configuration collides when P(collision) >= threshold."""
+    threshold: Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)] | None = None
+    """A configuration collides when P(collision) >= threshold (default 0.5)."""
+    safety: Annotated[float, Field(gt=0.0, lt=1.0, allow_inf_nan=False)] | None = None
+    """A target TPR whose threshold the model stored (e.g. 0.995); excludes `threshold`."""
+    verify: bool = False
+    """Re-check configurations in the model's uncertain band with PyBullet (exact answers)."""
     return_probabilities: bool = False
 
 
@@ -69,6 +73,10 @@ class PredictResponse(BaseModel):
     device: Literal["cpu", "cuda"]
     collision: list[bool]
     probability: list[float] | None
+    threshold: float
+    """The decision threshold applied (from `threshold`, `safety` or the 0.5 default)."""
+    verified: int
+    """How many configurations PyBullet re-checked (verify mode); their answers are exact."""
     latency_ms: float
     """Server time from body received to answer ready (excludes network and encoding)."""
 

@@ -144,19 +144,35 @@ async def predict(request: Request, state: StateDep) -> PredictResponse:
         raise input_error([where, "device"], str(exc)) from None
     predictor = await state.cache.aget(options.model_id, device)
     try:
+        threshold = predictor.threshold_for(options.safety, options.threshold)
+    except InvalidInput as exc:
+        raise input_error([where, "safety"], str(exc)) from None
+    if options.verify and predictor.verification_band is None:
+        raise input_error([where, "verify"], f"model {options.model_id} has no verify band")
+    try:
         validated = await anyio.to_thread.run_sync(predictor.validate, q)
     except InvalidInput as exc:
         raise input_error(
             ["body"] if where == "query" else ["body", "configurations"], str(exc)
         ) from None
     result = await _batcher(state, options.model_id, device).submit(validated)
-    probability = result.values
+    answer = result.values >= threshold
+    verified = 0
+    if options.verify:  # PyBullet re-checks the uncertain band, off the event loop
+        exact = await anyio.to_thread.run_sync(
+            predictor.answer, validated, result.values, threshold, True
+        )
+        answer, verified = exact.collision, int(exact.verified.sum())
     latency_s = time.perf_counter() - started
-    state.metrics.observe_request(options.model_id, device, len(q), result.queue_wait_s, latency_s)
+    state.metrics.observe_request(
+        options.model_id, device, len(q), result.queue_wait_s, latency_s, verified
+    )
     return PredictResponse(
         model_id=options.model_id,
         device=cast(Literal["cpu", "cuda"], device),
-        collision=(probability >= options.threshold).tolist(),
-        probability=probability.tolist() if options.return_probabilities else None,
+        collision=answer.tolist(),
+        probability=result.values.tolist() if options.return_probabilities else None,
+        threshold=threshold,
+        verified=verified,
         latency_ms=round(latency_s * 1e3, 4),
     )
