@@ -70,7 +70,7 @@ def start_server(registry: Path, port: int) -> subprocess.Popen[bytes]:
         try:
             if client.ready():
                 return server
-        except Exception:  # noqa: BLE001 - not listening yet
+        except Exception:
             pass
         time.sleep(0.2)
     server.terminate()
@@ -92,7 +92,7 @@ def run_cell(
                 began = time.perf_counter()
                 try:
                     answer = client.predict(model_id, q, binary=binary)
-                except BaseException as error:  # noqa: BLE001 - reported below
+                except BaseException as error:
                     errors.append(error)
                     return
                 elapsed = time.perf_counter() - began
@@ -172,7 +172,8 @@ def main(argv: list[str] | None = None) -> int:
         lines.append(
             f"| {body} | {batch} | {concurrency} | {cell['requests']} | "
             f"{cell['configs_per_s']:.0f} | {cell['us_per_config']:.2f} | {cell['p50_ms']:.1f} | "
-            f"{cell['p99_ms']:.1f} | {pybullet_us:.0f} | {pybullet_us / cell['us_per_config']:.1f}× |"
+            f"{cell['p99_ms']:.1f} | {pybullet_us:.0f} | "
+            f"{pybullet_us / cell['us_per_config']:.1f}× |"
         )
     text = "\n".join(lines)
     print(f"\n{os.cpu_count()} CPU cores, model {model_id} (21 DoF, |L| = 12, hidden 256)\n")
