@@ -24,6 +24,7 @@ import deepcollide_core
 from deepcollide_core.calibration import DEFAULT_THRESHOLD, calibrate
 from deepcollide_core.dataset import Dataset
 from deepcollide_core.evaluation import confusion, predict_proba, time_inference
+from deepcollide_core.fastpath import choose_dtype, serving_module
 from deepcollide_core.kinematics import SceneKinematics
 from deepcollide_core.models import export_model, fit_model
 from deepcollide_core.registry import Registry
@@ -164,9 +165,14 @@ def evaluate(
         return evaluation
     probabilities = predict_proba(model, test.q, device="cpu")
     matrix = confusion(test.y, probabilities >= DEFAULT_THRESHOLD)
-    timings: dict[str, Any] = {"cpu": time_inference(model, test.q, device="cpu")}
+    serving = choose_dtype(model, test.q, test.y)
+    served = serving_module(model, serving["dtype"])
+    timings: dict[str, Any] = {
+        "cpu": time_inference(served, test.q, device="cpu"),
+        "cpu_eager_float32": time_inference(model, test.q, device="cpu"),
+    }
     if torch.cuda.is_available():
-        timings["cuda"] = time_inference(model, test.q, device="cuda")
+        timings["cuda"] = time_inference(served, test.q, device="cuda")
     rate = test.collision_rate
     evaluation.update(
         {
@@ -183,6 +189,7 @@ def evaluate(
                 "cuda": timings["cuda"].seconds_per_config if "cuda" in timings else None,
             },
             "inference_timing": {k: dataclasses.asdict(v) for k, v in timings.items()},
+            "serving_dtype": serving,
         }
     )
     evaluation.update(calibrate(val_probabilities, validation.y, probabilities, test.y))
@@ -207,7 +214,7 @@ def run_training(
     if labelled is None:
         labelled, pybullet_seconds = label_request(request, scene, progress)
     else:
-        pybullet_seconds = _time_pybullet(request, scene, labelled["test"])
+        pybullet_seconds = _time_pybullet(request, scene, labelled.get("test"))
     train, validation = labelled["train"].split(request.dataset.validation_fraction)
     kinematics = SceneKinematics.from_scene(scene)
     _report(progress, "training", 0.0)
@@ -253,9 +260,9 @@ def run_training(
     return model_id
 
 
-def _time_pybullet(request: TrainingRequest, scene: Scene, test: Dataset) -> float:
-    rows = test.q[:PYBULLET_TIMING_ROWS]
-    if not len(rows):
+def _time_pybullet(request: TrainingRequest, scene: Scene, test: Dataset | None) -> float:
+    if test is None or not len(test):
         return 0.0
+    rows = test.q[:PYBULLET_TIMING_ROWS]
     with CollisionWorld(scene, label_options(request)) as world:
         return world.seconds_per_configuration(rows)

@@ -16,6 +16,7 @@ import torch
 
 from deepcollide_core.calibration import DEFAULT_THRESHOLD
 from deepcollide_core.errors import IncompatibleModel, InvalidInput
+from deepcollide_core.fastpath import BF16_ACCURACY_TOLERANCE, serving_module, warm_up
 from deepcollide_core.models import CollisionModel, import_model
 from deepcollide_core.registry import Registry
 from deepcollide_core.scene import Scene
@@ -70,7 +71,8 @@ class Predictor:
         self.scene = scene
         self._world: CollisionWorld | None = None
         self._world_lock = threading.Lock()
-        self.model = model.to(device).eval()
+        self.model = serving_module(model, self.serving_dtype(manifest, device)).to(device)
+        warm_up(self.model, int(manifest["dof"]), device)
         limits = manifest["joint_limits"]
         self.lower = np.asarray(limits["lower"], dtype=np.float64)
         self.upper = np.asarray(limits["upper"], dtype=np.float64)
@@ -84,6 +86,15 @@ class Predictor:
         model = import_model(tensors, manifest["model_config"])
         scene = registry.get_scene(manifest["scene_id"])
         return cls(model_id, model, manifest, resolve_device(device), scene)
+
+    @staticmethod
+    def serving_dtype(manifest: dict[str, Any], device: str) -> str:
+        """bfloat16 where training found it as accurate (and, on CPU, faster); else float32."""
+        report = manifest.get("evaluation", {}).get("serving_dtype", {})
+        if device == "cuda" and "bfloat16" in report and "float32" in report:
+            tolerance = report["float32"]["accuracy"] - BF16_ACCURACY_TOLERANCE
+            return "bfloat16" if report["bfloat16"]["accuracy"] >= tolerance else "float32"
+        return str(report.get("dtype", "float32"))
 
     @property
     def operating_points(self) -> list[dict[str, Any]]:

@@ -6,7 +6,7 @@ Layout under `root`::
     models/<model_id>/weights.safetensors   tensors (safetensors: no code runs on load)
     models/<model_id>/manifest.json         metadata, including the sha256 of the weights
     chunks/<key>/<index>.npz                labelled chunks of a fanned-out job
-    tmp/                                    in-flight writes (same filesystem, so renames are atomic)
+    tmp/                                    in-flight writes (same filesystem: renames are atomic)
 
 A model appears only through one `os.rename` of a complete temp directory, so readers see
 either nothing or both files; a crashed publish leaves only a temp directory, which is never
@@ -16,7 +16,9 @@ listed and is removed by a later `Registry(...)`. Loading checks the sha256 befo
 from __future__ import annotations
 
 import contextlib
+import csv
 import hashlib
+import io
 import json
 import os
 import re
@@ -28,7 +30,7 @@ import zipfile
 from collections.abc import Iterator
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import torch
 from pydantic import ValidationError
@@ -36,11 +38,9 @@ from safetensors import SafetensorError
 from safetensors.torch import load as load_safetensors
 from safetensors.torch import save_file
 
+from deepcollide_core.dataset import Dataset
 from deepcollide_core.errors import ArtifactCorrupt, InvalidInput, NotFound
 from deepcollide_core.scene import Scene
-
-if TYPE_CHECKING:
-    from deepcollide_core.dataset import Dataset
 
 WEIGHTS_FILE = "weights.safetensors"
 MANIFEST_FILE = "manifest.json"
@@ -50,6 +50,7 @@ STALE_TMP_SECONDS = 3600.0
 SCENE_ID = re.compile(r"^s-[0-9a-f]{16}$")
 MODEL_ID = re.compile(r"^m-[0-9a-f]{16}$")
 CHUNK_KEY = re.compile(r"^[a-z0-9-]{1,80}$")
+SWEEP_ID = re.compile(r"^w-[0-9a-f]{16}$")
 
 
 def _check(pattern: re.Pattern[str], value: object, what: str) -> str:
@@ -211,15 +212,21 @@ class Registry:
         """The manifest alone (no weights read, no checksum): cheap, for listings."""
         path = self._model_dir(model_id) / MANIFEST_FILE
         try:
-            text = path.read_text()
+            data = path.read_bytes()
         except FileNotFoundError:
             raise NotFound(f"model {model_id} not found") from None
+        except OSError as exc:  # a directory or unreadable file where the manifest belongs
+            raise ArtifactCorrupt(f"model {model_id}: manifest unreadable: {exc}") from exc
         try:
-            manifest = json.loads(text)
-        except json.JSONDecodeError as exc:
+            manifest = json.loads(data)
+        except (ValueError, RecursionError) as exc:  # bad JSON, bad UTF-8, absurd nesting
             raise ArtifactCorrupt(f"model {model_id}: manifest is not JSON: {exc}") from exc
         if not isinstance(manifest, dict) or not isinstance(manifest.get("sha256"), str):
             raise ArtifactCorrupt(f"model {model_id}: manifest lacks a sha256")
+        if manifest.get("model_id") != model_id:  # copied or edited under another id
+            raise ArtifactCorrupt(
+                f"model {model_id}: manifest names model {manifest.get('model_id')!r}"
+            )
         return manifest
 
     def load_model(self, model_id: str) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
@@ -241,7 +248,9 @@ class Registry:
         try:
             tensors = load_safetensors(data)
         except (SafetensorError, ValueError) as exc:
-            raise ArtifactCorrupt(f"model {model_id}: weights are not valid safetensors: {exc}") from exc
+            raise ArtifactCorrupt(
+                f"model {model_id}: weights are not valid safetensors: {exc}"
+            ) from exc
         return tensors, manifest
 
     def _model_ids(self) -> Iterator[str]:
@@ -303,8 +312,6 @@ class Registry:
         return self._chunk_path(key, index).is_file()
 
     def get_chunk(self, key: str, index: int) -> Dataset:
-        from deepcollide_core.dataset import Dataset
-
         path = self._chunk_path(key, index)
         if not path.is_file():
             raise NotFound(f"chunk {key}/{index} not found")
@@ -318,3 +325,49 @@ class Registry:
         directory = self.chunks_dir / _check(CHUNK_KEY, key, "chunk key")
         with contextlib.suppress(FileNotFoundError):
             self._retire(directory)
+
+    # Sweeps --------------------------------------------------------------------------------
+
+    def _sweep_dir(self, sweep_id: str) -> Path:
+        directory = self.root / "sweeps" / _check(SWEEP_ID, sweep_id, "sweep id")
+        directory.mkdir(parents=True, exist_ok=True)
+        return directory
+
+    def put_sweep(self, sweep_id: str, data: dict[str, Any]) -> None:
+        """Store a sweep's definition (its request, the submission's job ids), replacing any.
+
+        Results live in their own files (`put_sweep_results`), so a collect job finishing
+        while a submission records its job ids cannot overwrite one with the other.
+        """
+        text = json.dumps(data, indent=2, sort_keys=True, allow_nan=False)
+        self._atomic_write(self._sweep_dir(sweep_id) / "sweep.json", text.encode())
+
+    def put_sweep_results(self, sweep_id: str, results: dict[str, Any]) -> None:
+        """Store a collected sweep as JSON, and its `table` rows also as CSV."""
+        directory = self._sweep_dir(sweep_id)
+        rows: list[dict[str, Any]] = results.get("table") or []
+        columns = list(dict.fromkeys(key for row in rows for key in row))
+        buffer = io.StringIO()
+        writer = csv.DictWriter(buffer, fieldnames=columns, lineterminator="\n")
+        writer.writeheader()
+        writer.writerows(rows)
+        self._atomic_write(directory / "results.csv", buffer.getvalue().encode())
+        text = json.dumps(results, indent=2, allow_nan=False)
+        self._atomic_write(directory / "results.json", text.encode())
+
+    def get_sweep(self, sweep_id: str) -> dict[str, Any]:
+        """The stored definition, with `results` (the last collected table) or None."""
+        directory = self.root / "sweeps" / _check(SWEEP_ID, sweep_id, "sweep id")
+        try:
+            data: dict[str, Any] = json.loads((directory / "sweep.json").read_text())
+        except FileNotFoundError:
+            raise NotFound(f"sweep {sweep_id} not found") from None
+        except json.JSONDecodeError as exc:
+            raise ArtifactCorrupt(f"sweep {sweep_id}: definition is not JSON: {exc}") from exc
+        try:
+            data["results"] = json.loads((directory / "results.json").read_text())
+        except FileNotFoundError:
+            data["results"] = None
+        except json.JSONDecodeError as exc:
+            raise ArtifactCorrupt(f"sweep {sweep_id}: results are not JSON: {exc}") from exc
+        return data

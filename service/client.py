@@ -179,15 +179,21 @@ class DeepCollideClient:
         model_id: str,
         q: np.ndarray,
         device: Literal["cpu", "cuda", "auto"] = "cpu",
-        threshold: float = 0.5,
+        threshold: float | None = None,
         probabilities: bool = False,
         binary: bool = True,
+        safety: float | None = None,
+        verify: bool = False,
     ) -> np.ndarray:
         """(n,) bool collision flags, or (n,) float32 P(collision) when `probabilities`.
 
         `q` is (n, dof) radians; `binary` sends it as `.npy` (float32 or float64 as given).
+        `safety` picks a stored operating point (a target TPR such as 0.995) instead of a raw
+        `threshold`; `verify` has PyBullet re-check the model's uncertain band.
         """
-        answer = self.predict_raw(model_id, q, device, threshold, probabilities, binary)
+        answer = self.predict_raw(
+            model_id, q, device, threshold, probabilities, binary, safety=safety, verify=verify
+        )
         if probabilities:
             return np.asarray(answer["probability"], dtype=np.float32)
         return np.asarray(answer["collision"], dtype=bool)
@@ -197,18 +203,25 @@ class DeepCollideClient:
         model_id: str,
         q: np.ndarray,
         device: Literal["cpu", "cuda", "auto"] = "cpu",
-        threshold: float = 0.5,
+        threshold: float | None = None,
         probabilities: bool = False,
         binary: bool = True,
+        *,
+        safety: float | None = None,
+        verify: bool = False,
     ) -> dict[str, Any]:
         """The whole JSON answer: `{"model_id", "device", "collision", "probability",
-        "latency_ms"}`."""
+        "threshold", "verified", "latency_ms"}`."""
         options: dict[str, Any] = {
             "model_id": model_id,
             "device": device,
-            "threshold": threshold,
             "return_probabilities": probabilities,
+            "verify": verify,
         }
+        if threshold is not None:
+            options["threshold"] = threshold
+        if safety is not None:
+            options["safety"] = safety
         array = np.asarray(q)
         if binary:
             if array.dtype not in (np.float32, np.float64):

@@ -92,7 +92,19 @@ def test_predict_binary_and_json_agree_with_the_predictor(
         assert flags.dtype == np.bool_
         np.testing.assert_array_equal(flags, expected >= 0.3)
     raw = dc.predict_raw(model_id, q[:2])
-    assert set(raw) == {"model_id", "device", "collision", "probability", "latency_ms"}
+    assert set(raw) == {
+        "model_id",
+        "device",
+        "collision",
+        "probability",
+        "threshold",
+        "verified",
+        "latency_ms",
+    }
+    safe = dc.predict_raw(model_id, q, safety=0.999, verify=True)
+    stored = dc.model(model_id)["evaluation"]["operating_points"]
+    assert safe["threshold"] == next(p["threshold"] for p in stored if p["target_tpr"] == 0.999)
+    assert 0 <= safe["verified"] <= len(q)
 
 
 def test_reads_and_errors(dc: DeepCollideClient, registry_root: tuple[Path, str]) -> None:

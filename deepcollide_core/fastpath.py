@@ -1,0 +1,158 @@
+"""The serving path of a DeepCollide network: BatchNorm folded, skip split, dtype chosen.
+
+Training keeps the paper's modules (BatchNorm with running statistics, a concatenation for
+the skip connection). At inference all of that is affine, so each Linear → BatchNorm pair
+becomes one Linear, the output BatchNorm folds into the last Linear, and the skip input's
+weight is split in two so no concatenated copy is ever made. FK and the Fourier encoding stay
+in float32 (positions and phases need the precision); the matrix products run in the chosen
+dtype — bfloat16 on CPUs with AMX and on GPUs, when it keeps test accuracy within
+`BF16_ACCURACY_TOLERANCE` of float32 (checked after training, recorded in the manifest).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from deepcollide_core.models import CollisionModel
+from deepcollide_core.models.deepcollide import DeepCollideNet, FourierEncoding
+
+BF16_ACCURACY_TOLERANCE = 0.001
+"""bfloat16 serves only if its test accuracy is at most 0.1 points below float32's."""
+
+TIMING_BATCH = 5000
+WARMUP_BUCKETS = (1, 64, 1024, 16384)
+"""Batch sizes run once after loading, so the first real request hits warm kernels."""
+
+
+def _fold(linear: nn.Linear, norm: nn.Module | None) -> tuple[torch.Tensor, torch.Tensor]:
+    """W, b of `norm(linear(x))` as one affine map (eval-mode BatchNorm statistics)."""
+    weight = linear.weight.detach().double()
+    bias = linear.bias.detach().double()
+    if isinstance(norm, nn.BatchNorm1d):
+        assert norm.running_mean is not None and norm.running_var is not None
+        scale = norm.weight.detach().double() / torch.sqrt(norm.running_var.double() + norm.eps)
+        weight = weight * scale[:, None]
+        bias = (bias - norm.running_mean.double()) * scale + norm.bias.detach().double()
+    return weight, bias
+
+
+def _affine_layers(block: nn.Sequential) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """The (W, b) of every Linear in a block, each folded with the BatchNorm after it."""
+    modules = list(block)
+    layers = []
+    for i, module in enumerate(modules):
+        if isinstance(module, nn.Linear):
+            following = modules[i + 1] if i + 1 < len(modules) else None
+            layers.append(_fold(module, following))
+    return layers
+
+
+class FastDeepCollide(nn.Module):
+    """q (n, dof) → logits (n,), numerically the trained network up to the dtype's rounding."""
+
+    def __init__(self, model: CollisionModel, dtype: torch.dtype = torch.float32) -> None:
+        super().__init__()
+        net = model.head
+        if not isinstance(net, DeepCollideNet):
+            raise TypeError("the fast path applies to DeepCollide networks only")
+        self.features = model.features
+        self.encoding = net.encoding if isinstance(net.encoding, FourierEncoding) else None
+        self.skip = net.config.skip
+        self.dtype = dtype
+        block1 = _affine_layers(net.block1)
+        block2 = _affine_layers(net.block2)
+        out_w, out_b = block2[-1]
+        if isinstance(net.output_norm, nn.BatchNorm1d):
+            norm = net.output_norm
+            assert norm.running_mean is not None and norm.running_var is not None
+            scale = norm.weight.detach().double() / torch.sqrt(norm.running_var.double() + norm.eps)
+            out_w = out_w * scale[:, None]
+            out_b = (out_b - norm.running_mean.double()) * scale + norm.bias.detach().double()
+        encoded = net.config.encoded_dim
+        first_w, first_b = block2[0]
+        self.block1 = nn.ParameterList()
+        for w, b in block1:
+            self._add(self.block1, w, b)
+        split = encoded if self.skip else 0  # block 2's input is [e, h] or h alone
+        self.skip_e = nn.Parameter(first_w[:, :split].T.contiguous().to(dtype), False)
+        self.skip_h = nn.Parameter(first_w[:, split:].T.contiguous().to(dtype), False)
+        self.skip_b = nn.Parameter(first_b.to(dtype), False)
+        self.block2 = nn.ParameterList()
+        for w, b in block2[1:-1]:
+            self._add(self.block2, w, b)
+        self.out_w = nn.Parameter(out_w.T.contiguous().to(dtype), False)
+        self.out_b = nn.Parameter(out_b.to(dtype), False)
+
+    def _add(self, store: nn.ParameterList, weight: torch.Tensor, bias: torch.Tensor) -> None:
+        store.append(nn.Parameter(weight.T.contiguous().to(self.dtype), False))
+        store.append(nn.Parameter(bias.to(self.dtype), False))
+
+    def forward(self, q: torch.Tensor) -> torch.Tensor:
+        x = self.features(q.float())  # (n, D) float32: FK (+ standardisation)
+        e = (self.encoding(x) if self.encoding is not None else x).to(self.dtype)  # (n, enc)
+        h = e
+        for i in range(0, len(self.block1), 2):
+            h = torch.relu_(torch.addmm(self.block1[i + 1], h, self.block1[i]))
+        if self.skip:
+            h = torch.addmm(self.skip_b, e, self.skip_e).addmm_(h, self.skip_h).relu_()
+        else:
+            h = torch.addmm(self.skip_b, h, self.skip_h).relu_()
+        for i in range(0, len(self.block2), 2):
+            h = torch.relu_(torch.addmm(self.block2[i + 1], h, self.block2[i]))
+        return torch.addmm(self.out_b, h, self.out_w).squeeze(1).float()
+
+
+def serving_module(model: CollisionModel, dtype_name: str = "float32") -> nn.Module:
+    """What a predictor runs: the fast path for DeepCollide, the model itself otherwise."""
+    if isinstance(model.head, DeepCollideNet):
+        return FastDeepCollide(model, getattr(torch, dtype_name)).eval()
+    return model.eval()
+
+
+def _seconds_per_config(module: nn.Module, q: torch.Tensor, repeats: int = 5) -> float:
+    with torch.inference_mode():
+        module(q)
+        samples = []
+        for _ in range(repeats):
+            began = time.perf_counter()
+            module(q)
+            samples.append(time.perf_counter() - began)
+    return float(np.median(samples)) / len(q)
+
+
+def choose_dtype(model: CollisionModel, q: np.ndarray, y: np.ndarray) -> dict[str, Any]:
+    """Measure float32 and bfloat16 fast paths on the test split and pick the serving dtype.
+
+    bfloat16 wins only when it is faster here *and* its accuracy stays within tolerance; the
+    figures are stored so the choice can be audited.
+    """
+    if not isinstance(model.head, DeepCollideNet) or len(q) == 0:
+        return {"dtype": "float32", "reason": "no fast path for this model kind"}
+    tensor = torch.from_numpy(np.ascontiguousarray(q, dtype=np.float32))
+    report: dict[str, Any] = {"batch_size": min(len(q), TIMING_BATCH)}
+    for name in ("float32", "bfloat16"):
+        module = serving_module(model, name)
+        with torch.inference_mode():
+            logits = module(tensor).numpy()
+        report[name] = {
+            "accuracy": float(((logits > 0) == (y == 1)).mean()),
+            "seconds_per_config": _seconds_per_config(module, tensor[:TIMING_BATCH]),
+        }
+    fp32, bf16 = report["float32"], report["bfloat16"]
+    accurate = bf16["accuracy"] >= fp32["accuracy"] - BF16_ACCURACY_TOLERANCE
+    faster = bf16["seconds_per_config"] < fp32["seconds_per_config"]
+    report["dtype"] = "bfloat16" if accurate and faster else "float32"
+    report["threads"] = torch.get_num_threads()
+    return report
+
+
+def warm_up(module: nn.Module, dof: int, device: str) -> None:
+    """Run each bucket size once so allocations and kernel selection happen before traffic."""
+    with torch.inference_mode():
+        for size in WARMUP_BUCKETS:
+            module(torch.zeros(size, dof, device=device))

@@ -1,0 +1,55 @@
+"""The folded serving network answers like the trained one, for every ablation switch."""
+
+import numpy as np
+import pytest
+import torch
+
+from deepcollide_core.fastpath import FastDeepCollide, choose_dtype, serving_module, warm_up
+from deepcollide_core.kinematics import SceneKinematics
+from deepcollide_core.models import fit_model
+from deepcollide_core.spec import DeepCollideSpec
+from tests.helpers import one_arm_scene
+
+
+def trained(**params: object):
+    kinematics = SceneKinematics.from_scene(one_arm_scene())
+    rng = np.random.default_rng(0)
+    q = rng.uniform(kinematics.lower.numpy(), kinematics.upper.numpy(), (256, 7))
+    y = (q[:, 1] > 0).astype(np.uint8)
+    spec = DeepCollideSpec.model_validate(
+        {"params": {"epochs": 2, "hidden": 32, "frequencies": 3, **params}}
+    )
+    return fit_model(spec, kinematics, q[:200], y[:200], q[200:], y[200:]).model, q
+
+
+@pytest.mark.parametrize(
+    "params",
+    [
+        {},
+        {"recipe": "paper"},
+        {"skip": False},
+        {"positional_encoding": False},
+        {"output_bn": True, "features": "joints"},
+    ],
+)
+def test_folded_network_matches_the_trained_one(params: dict) -> None:
+    model, q = trained(**params)
+    tensor = torch.from_numpy(q).float()
+    with torch.inference_mode():
+        expected = model(tensor)
+        folded = FastDeepCollide(model)(tensor)
+    assert torch.allclose(folded, expected, atol=1e-4, rtol=1e-4)
+    bf16 = serving_module(model, "bfloat16")
+    with torch.inference_mode():
+        agree = ((bf16(tensor) > 0) == (expected > 0)).float().mean()
+    assert agree > 0.95
+
+
+def test_choose_dtype_reports_both_and_picks_one() -> None:
+    model, q = trained()
+    y = (q[:, 1] > 0).astype(np.uint8)
+    report = choose_dtype(model, q, y)
+    assert report["dtype"] in ("float32", "bfloat16")
+    for name in ("float32", "bfloat16"):
+        assert 0 <= report[name]["accuracy"] <= 1 and report[name]["seconds_per_config"] > 0
+    warm_up(serving_module(model, report["dtype"]), 7, "cpu")

@@ -1,0 +1,182 @@
+"""Job functions, enqueued by import path (`"worker.jobs.train"`) with JSON string arguments.
+
+A submission is one `train` job. When it has more rows than one chunk it fans out:
+
+    train ──▶ label_chunk × N  (queue `<queue>-chunks`, any worker, results in the registry)
+          └─▶ train_from_chunks (depends on all N; trains, evaluates, publishes)
+
+and records the final job's id in `meta["next_job_id"]` (the chunk jobs' ids in
+`meta["chunk_job_ids"]`), so whoever polls the submission can follow the work. Fan-out job ids
+are derived from the parent's, so a retried parent enqueues nothing twice, and they inherit
+the parent's timeout, TTLs and retry policy (`meta["retries"]`, set by the enqueuer).
+
+Core modules that import torch are imported inside the functions: they run in the forked work
+horse, never in the worker parent.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import time
+from typing import TYPE_CHECKING, Any
+
+from rq import Queue, Retry, get_current_job
+from rq.exceptions import DuplicateJobError
+from rq.job import Job
+
+from deepcollide_core.spec import TrainingRequest
+from worker.settings import WorkerSettings, chunk_queue_name
+
+if TYPE_CHECKING:
+    from deepcollide_core.pipeline import ChunkSpec
+    from deepcollide_core.registry import Registry
+
+
+class MetaProgress:
+    """A pipeline progress callback that writes `stage`/`progress` into the job's meta.
+
+    Throttled to one Redis write per `interval_s`, except that a new stage is always written,
+    so pollers see every stage (including "done") without training waiting on Redis per batch.
+    """
+
+    def __init__(self, job: Job, interval_s: float) -> None:
+        self.job = job
+        self.interval_s = interval_s
+        self._stage: str | None = None
+        self._written_at = float("-inf")
+
+    def __call__(self, stage: str, fraction: float) -> None:
+        now = time.monotonic()
+        if stage == self._stage and now - self._written_at < self.interval_s:
+            return
+        self._stage, self._written_at = stage, now
+        self.job.meta.update(stage=stage, progress=round(min(max(fraction, 0.0), 1.0), 4))
+        self.job.save_meta()
+
+
+def _context() -> tuple[Job, WorkerSettings, Registry]:
+    from deepcollide_core.registry import Registry
+
+    job = get_current_job()
+    if job is None:
+        raise RuntimeError("worker.jobs functions run inside an RQ worker; call the pipeline")
+    settings = WorkerSettings()
+    return job, settings, Registry(settings.registry)
+
+
+def train(request_json: str, chunk_size: int | None = None) -> str:
+    """Train and publish the model of a request (JSON); returns its model id.
+
+    `chunk_size` (configurations per labeling job) defaults to the worker's setting; a
+    request with more rows (train + test) fans out and returns once the chunk jobs and the
+    final training job are enqueued.
+    """
+    from deepcollide_core import pipeline
+
+    job, settings, registry = _context()
+    request = TrainingRequest.model_validate_json(request_json)
+    size = chunk_size or settings.chunk_size
+    plan = pipeline.plan_chunks(request, size)  # chunks are whole blocks: maybe just one
+    rows = request.dataset.train + request.dataset.test
+    if rows > size and len(plan) > 1 and not registry.has_model(request.model_id):
+        _fan_out(job, request, request_json, plan)
+        return request.model_id
+    return pipeline.run_training(
+        request, registry, job_id=job.id, progress=MetaProgress(job, settings.progress_interval_s)
+    )
+
+
+def _fan_out(job: Job, request: TrainingRequest, request_json: str, plan: list[ChunkSpec]) -> None:
+    from deepcollide_core.pipeline import STAGE_SPANS
+
+    key = f"{request.model_id}-{job.id}"  # per submission: duplicates never share chunks
+    chunk_ids = [f"{job.id}-chunk-{index}" for index in range(len(plan))]
+    final_id = f"{job.id}-final"
+    # Recorded before enqueueing: a poller that sees the ids always finds the jobs or their
+    # parent still running.
+    job.meta.update(
+        stage="labeling",
+        progress=0.0,
+        chunk_job_ids=chunk_ids,
+        next_job_id=final_id,
+        labeling_span=list(STAGE_SPANS["labeling"]),
+    )
+    job.save_meta()
+    queue = Queue(chunk_queue_name(job.origin), connection=job.connection)
+    options = _inherited_options(job)
+    for index, (chunk, chunk_id) in enumerate(zip(plan, chunk_ids, strict=True)):
+        with contextlib.suppress(DuplicateJobError):  # enqueued by an earlier attempt
+            queue.enqueue(
+                "worker.jobs.label_chunk",
+                request_json,
+                chunk.model_dump_json(),
+                key,
+                index,
+                job_id=chunk_id,
+                unique=True,
+                meta={"model_id": request.model_id},
+                **options,
+            )
+    if not Job.exists(final_id, connection=job.connection):
+        queue.enqueue(
+            "worker.jobs.train_from_chunks",
+            request_json,
+            json.dumps([chunk.model_dump(mode="json") for chunk in plan]),
+            key,
+            job_id=final_id,
+            depends_on=chunk_ids,
+            meta={"model_id": request.model_id, "parent_job_id": job.id},
+            **options,
+        )
+
+
+def _inherited_options(job: Job) -> dict[str, Any]:
+    """The enqueue options of a fan-out job: the parent's timeout, TTLs and retry policy."""
+    retries = int(job.meta.get("retries", 0))
+    return {
+        "job_timeout": job.timeout,
+        "result_ttl": job.result_ttl,
+        "failure_ttl": job.failure_ttl,
+        "retry": Retry(max=retries, interval=job.retry_intervals or 0) if retries > 0 else None,
+    }
+
+
+def label_chunk(request_json: str, chunk_json: str, key: str, index: int) -> str:
+    """Label one chunk of a request and store it as chunk `index` under `key`; returns
+    `key/index`. Skips work already done (a stored chunk, or a model published meanwhile)."""
+    from deepcollide_core import pipeline
+
+    _, _, registry = _context()
+    request = TrainingRequest.model_validate_json(request_json)
+    if not registry.has_chunk(key, index) and not registry.has_model(request.model_id):
+        chunk = pipeline.ChunkSpec.model_validate_json(chunk_json)
+        registry.put_chunk(key, index, pipeline.label_chunk(request, chunk))
+    return f"{key}/{index}"
+
+
+def train_from_chunks(request_json: str, plan_json: str, key: str) -> str:
+    """Merge the labelled chunks of `plan` (in plan order), train, publish, drop the chunks."""
+    from deepcollide_core import pipeline
+    from deepcollide_core.dataset import Dataset
+
+    job, settings, registry = _context()
+    request = TrainingRequest.model_validate_json(request_json)
+    if not registry.has_model(request.model_id):
+        plan = [pipeline.ChunkSpec.model_validate(chunk) for chunk in json.loads(plan_json)]
+        splits: dict[str, None] = dict.fromkeys(chunk.split for chunk in plan)
+        labelled = {
+            split: Dataset.concatenate(
+                [registry.get_chunk(key, i) for i, chunk in enumerate(plan) if chunk.split == split]
+            )
+            for split in splits
+        }
+        pipeline.run_training(
+            request,
+            registry,
+            job_id=job.meta.get("parent_job_id", job.id),
+            progress=MetaProgress(job, settings.progress_interval_s),
+            labelled=labelled,
+        )
+    registry.delete_chunks(key)
+    return request.model_id
