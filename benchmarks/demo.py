@@ -16,14 +16,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import socket
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
+from local_service import running_service
 
 from deepcollide_core.sampling import uniform
 from deepcollide_core.scene import Scene
@@ -38,26 +36,6 @@ REQUEST = {
 FRESH_CONFIGURATIONS = 2000
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def wait_ready(client: DeepCollideClient, processes: list[subprocess.Popen[bytes]]) -> None:
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:
-        if any(p.poll() is not None for p in processes):
-            raise SystemExit("a DeepCollide process exited during start-up")
-        try:
-            if client.ready():
-                return
-        except Exception:  # noqa: BLE001 - not listening yet
-            pass
-        time.sleep(0.3)
-    raise SystemExit("the API did not become ready within 60 s")
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--redis", help="Redis URL: run jobs through RQ with a local worker")
@@ -65,73 +43,55 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=Path("demo-out"))
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
-    port = free_port()
-    env = {
-        **os.environ,
-        "DEEPCOLLIDE_REGISTRY": str(args.registry),
-        "DEEPCOLLIDE_PORT": str(port),
-        "DEEPCOLLIDE_HOST": "127.0.0.1",
-    }
-    env.pop("DEEPCOLLIDE_API_KEY", None)
-    if args.redis:
-        env["DEEPCOLLIDE_REDIS_URL"] = args.redis
-    else:
-        env.pop("DEEPCOLLIDE_REDIS_URL", None)
-    processes = [subprocess.Popen([sys.executable, "-m", "service"], env=env)]
-    if args.redis:
-        processes.append(subprocess.Popen([sys.executable, "-m", "worker"], env=env))
-    try:
-        with DeepCollideClient(f"http://127.0.0.1:{port}", timeout=60) as client:
-            wait_ready(client, processes)
-            print(f"API ready on port {port} ({'RQ worker' if args.redis else 'in-process jobs'})")
-            created = client.create_scene(REQUEST)
-            print(f"POST /scenes → {created}")
-            job = client.wait(
-                created["job_id"],
-                timeout=1800,
-                poll=1.0,
-                on_progress=lambda info: print(
-                    f"  job {info['status']:>8} {info['stage'] or '':<11} "
-                    f"{100 * (info['progress'] or 0):5.1f} %",
-                    flush=True,
-                ),
-            )
-            model_id = job["model_id"]
-            scene_info = client.scene(created["scene_id"])
-            image = args.out / "scene.png"
-            image.write_bytes(client.scene_image(created["scene_id"]))
-            print(f"scene {created['scene_id']}: {scene_info['dof']} DoF, picture in {image}")
+    mode = "an RQ worker" if args.redis else "in-process jobs"
+    with (
+        running_service(args.registry, redis_url=args.redis) as url,
+        DeepCollideClient(url, timeout=60) as client,
+    ):
+        print(f"API ready at {url} ({mode})")
+        created = client.create_scene(REQUEST)
+        print(f"POST /scenes → {created}")
+        job = client.wait(
+            created["job_id"],
+            timeout=1800,
+            poll=1.0,
+            on_progress=lambda info: print(
+                f"  job {info['status']:>8} {info['stage'] or '':<11} "
+                f"{100 * (info['progress'] or 0):5.1f} %",
+                flush=True,
+            ),
+        )
+        model_id = job["model_id"]
+        scene_info = client.scene(created["scene_id"])
+        image = args.out / "scene.png"
+        image.write_bytes(client.scene_image(created["scene_id"]))
+        print(f"scene {created['scene_id']}: {scene_info['dof']} DoF, picture in {image}")
 
-            lower = np.asarray(scene_info["joint_limits"]["lower"])
-            upper = np.asarray(scene_info["joint_limits"]["upper"])
-            q = uniform(np.random.default_rng(2026), lower, upper, FRESH_CONFIGURATIONS)
+        lower = np.asarray(scene_info["joint_limits"]["lower"])
+        upper = np.asarray(scene_info["joint_limits"]["upper"])
+        q = uniform(np.random.default_rng(2026), lower, upper, FRESH_CONFIGURATIONS)
+        began = time.perf_counter()
+        predicted = client.predict(model_id, q)
+        http_seconds = time.perf_counter() - began
+        with CollisionWorld(Scene.model_validate(scene_info["scene"])) as world:
             began = time.perf_counter()
-            predicted = client.predict(model_id, q)
-            http_seconds = time.perf_counter() - began
-            with CollisionWorld(Scene.model_validate(scene_info["scene"])) as world:
-                began = time.perf_counter()
-                truth = world.label(q).collision.astype(bool)
-                pybullet_seconds = time.perf_counter() - began
-            agreement = float((predicted == truth).mean())
-            print(f"\nfirst configurations: predicted {predicted[:8].astype(int).tolist()}")
-            print(f"                      PyBullet  {truth[:8].astype(int).tolist()}")
-            print(
-                f"{FRESH_CONFIGURATIONS} fresh configurations: {agreement:.1%} agree with PyBullet "
-                f"(majority rule {max(truth.mean(), 1 - truth.mean()):.1%}); one HTTP request took "
-                f"{http_seconds * 1e3:.0f} ms vs PyBullet {pybullet_seconds * 1e3:.0f} ms"
-            )
-            metrics = client.metrics(model_id)
-            evaluation = {
-                k: metrics["evaluation"][k]
-                for k in ("accuracy", "tpr", "tnr", "train_seconds", "pybullet_seconds_per_config")
-            }
-            print("\nGET /models/{id}/metrics (abridged):")
-            print(json.dumps({"evaluation": evaluation, "serving": metrics["serving"]}, indent=2))
-    finally:
-        for process in processes:
-            process.terminate()
-        for process in processes:
-            process.wait(timeout=30)
+            truth = world.label(q).collision.astype(bool)
+            pybullet_seconds = time.perf_counter() - began
+        agreement = float((predicted == truth).mean())
+        print(f"\nfirst configurations: predicted {predicted[:8].astype(int).tolist()}")
+        print(f"                      PyBullet  {truth[:8].astype(int).tolist()}")
+        print(
+            f"{FRESH_CONFIGURATIONS} fresh configurations: {agreement:.1%} agree with PyBullet "
+            f"(majority rule {max(truth.mean(), 1 - truth.mean()):.1%}); one HTTP request took "
+            f"{http_seconds * 1e3:.0f} ms vs PyBullet {pybullet_seconds * 1e3:.0f} ms"
+        )
+        metrics = client.metrics(model_id)
+        evaluation = {
+            k: metrics["evaluation"][k]
+            for k in ("accuracy", "tpr", "tnr", "train_seconds", "pybullet_seconds_per_config")
+        }
+        print("\nGET /models/{id}/metrics (abridged):")
+        print(json.dumps({"evaluation": evaluation, "serving": metrics["serving"]}, indent=2))
     return 0
 
 

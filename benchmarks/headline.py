@@ -12,23 +12,10 @@ on the same test configurations.
 
 from __future__ import annotations
 
-import argparse
-import json
-import platform
-import statistics
 import sys
-import time
-from pathlib import Path
 from typing import Any
 
-import torch
-
-from deepcollide_core.kinematics import SceneKinematics
-from deepcollide_core.models import fit_model
-from deepcollide_core.pipeline import evaluate, label_request
-from deepcollide_core.spec import TrainingRequest, resolve_scene
-
-OUT = Path(__file__).parent / "out"
+from paper_setting import evaluate_models, mean_std, parse_args, report
 
 MODELS: dict[str, dict[str, Any]] = {
     "deepcollide-paper": {
@@ -57,69 +44,18 @@ PAPER = {
 }
 
 
-def request_for(seed: int, model: dict[str, Any], train: int, test: int) -> TrainingRequest:
-    return TrainingRequest.model_validate(
-        {
-            "scene": {"generate": {"robots": 3, "obstacles": 25, "seed": seed}},
-            "dataset": {"train": train, "test": test, "seed": seed},
-            "model": model,
-        }
-    )
-
-
-def run_seed(seed: int, names: list[str], train: int, test: int) -> dict[str, dict[str, Any]]:
-    first = request_for(seed, MODELS[names[0]], train, test)
-    scene = resolve_scene(first.scene)
-    began = time.perf_counter()
-    labelled, pybullet_seconds = label_request(first, scene)
-    print(
-        f"seed {seed}: labelled {train + test} in {time.perf_counter() - began:.0f} s, "
-        f"test collision rate {labelled['test'].collision_rate:.3f}",
-        flush=True,
-    )
-    kinematics = SceneKinematics.from_scene(scene)
-    fit_part, validation = labelled["train"].split(first.dataset.validation_fraction)
-    results = {}
-    for name in names:
-        request = request_for(seed, MODELS[name], train, test)
-        fit = fit_model(
-            request.model,
-            kinematics,
-            fit_part.q,
-            fit_part.y,
-            validation.q,
-            validation.y,
-            terms_train=fit_part.terms,
-            terms_val=validation.terms,
-            term_names=fit_part.term_names,
-        )
-        results[name] = evaluate(
-            fit.model, labelled["test"], validation, pybullet_seconds, fit.train_seconds
-        )
-        print(
-            f"  {name}: accuracy {results[name]['accuracy']:.4f}, train {fit.train_seconds:.0f} s",
-            flush=True,
-        )
-    return results
-
-
-def mean_std(values: list[float], scale: float = 1.0, digits: int = 2) -> str:
-    scaled = [v * scale for v in values]
-    if len(scaled) == 1:
-        return f"{scaled[0]:.{digits}f}"
-    return f"{statistics.mean(scaled):.{digits}f} ± {statistics.stdev(scaled):.{digits}f}"
-
-
-def table(per_seed: list[dict[str, dict[str, Any]]], names: list[str]) -> str:
+def table(results: dict[str, list[dict[str, Any]]], names: list[str]) -> str:
     columns = [
-        "model", "accuracy %", "TPR %", "TNR %", "train s", "µs/config (CPU)",
-        "PyBullet µs/config", "speed-up vs PyBullet", "paper: acc / TPR / TNR / train s / µs",
+        "model", "accuracy %", "TPR %", "TNR %", "train s", "µs/config fp32 eager",
+        "µs/config served", "PyBullet µs/config", "speed-up (served) vs PyBullet",
+        "paper: acc / TPR / TNR / train s / µs",
     ]  # fmt: skip
     header = "| " + " | ".join(columns) + " |\n|" + "---|" * len(columns) + "\n"
     rows = []
     for name in names:
-        runs = [seed[name] for seed in per_seed]
+        runs = results[name]
         cpu = [r["inference_seconds_per_config"]["cpu"] for r in runs]
+        eager = [r["inference_timing"]["cpu_eager_float32"]["seconds_per_config"] for r in runs]
         bullet = [r["pybullet_seconds_per_config"] for r in runs]
         ratio = [b / c for b, c in zip(bullet, cpu, strict=True)]
         rows.append(
@@ -127,37 +63,18 @@ def table(per_seed: list[dict[str, dict[str, Any]]], names: list[str]) -> str:
             f"{mean_std([r['tpr'] for r in runs], 100, 1)} | "
             f"{mean_std([r['tnr'] for r in runs], 100, 1)} | "
             f"{mean_std([r['train_seconds'] for r in runs], 1, 0)} | "
-            f"{mean_std(cpu, 1e6, 1)} | {mean_std(bullet, 1e6, 0)} | "
+            f"{mean_std(eager, 1e6, 1)} | {mean_std(cpu, 1e6, 1)} | {mean_std(bullet, 1e6, 0)} | "
             f"{mean_std(ratio, 1, 1)}× | {PAPER[name]} |"
         )
-    majority = [seed[names[0]]["majority_accuracy"] for seed in per_seed]
-    rows.append(f"| majority rule | {mean_std(majority, 100)} | | | | | | | ≈ 62 |")
+    majority = [run["majority_accuracy"] for run in results[names[0]]]
+    rows.append(f"| majority rule | {mean_std(majority, 100)} | | | | | | | | ≈ 62 |")
     return header + "\n".join(rows)
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    parser.add_argument("--train", type=int, default=30_000)
-    parser.add_argument("--test", type=int, default=5_000)
-    parser.add_argument("--models", nargs="+", default=list(MODELS), choices=list(MODELS))
-    parser.add_argument("--quick", action="store_true", help="3k/1k samples, seed 0 only")
-    args = parser.parse_args(argv)
-    if args.quick:
-        args.seeds, args.train, args.test = [0], 3_000, 1_000
-    per_seed = [run_seed(seed, args.models, args.train, args.test) for seed in args.seeds]
-    machine = (
-        f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads, "
-        f"torch {torch.__version__}"
-    )
-    text = table(per_seed, args.models)
-    print(f"\nseeds {args.seeds}, {args.train} train / {args.test} test, {machine}\n")
-    print(text)
-    OUT.mkdir(exist_ok=True)
-    (OUT / "headline.json").write_text(
-        json.dumps({"args": vars(args), "machine": machine, "results": per_seed}, indent=2)
-    )
-    (OUT / "headline.md").write_text(text + "\n")
+    args = parse_args(__doc__.split("\n")[0], list(MODELS), argv)
+    results = evaluate_models(args, MODELS)
+    report("headline", args, table(results, args.models), results)
     return 0
 
 

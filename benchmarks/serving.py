@@ -15,9 +15,7 @@ from __future__ import annotations
 
 import argparse
 import os
-import socket
 import statistics
-import subprocess
 import sys
 import tempfile
 import threading
@@ -25,6 +23,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from local_service import running_service
 
 from deepcollide_core.pipeline import run_training
 from deepcollide_core.registry import Registry
@@ -40,41 +39,6 @@ REQUEST = {
     "model": {"kind": "deepcollide", "params": {"frequencies": 12, "epochs": 1}},
 }
 PYBULLET_ROWS = 2000
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def start_server(registry: Path, port: int) -> subprocess.Popen[bytes]:
-    env = {
-        **os.environ,
-        "DEEPCOLLIDE_REGISTRY": str(registry),
-        "DEEPCOLLIDE_PORT": str(port),
-        "DEEPCOLLIDE_HOST": "127.0.0.1",
-    }
-    env.pop("DEEPCOLLIDE_REDIS_URL", None)
-    server = subprocess.Popen(
-        [sys.executable, "-m", "service"],
-        env=env,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    client = DeepCollideClient(f"http://127.0.0.1:{port}")
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:
-        if server.poll() is not None:
-            raise RuntimeError("the service exited during start-up")
-        try:
-            if client.ready():
-                return server
-        except Exception:
-            pass
-        time.sleep(0.2)
-    server.terminate()
-    raise RuntimeError("the service did not become ready within 60 s")
 
 
 def run_cell(
@@ -144,11 +108,8 @@ def main(argv: list[str] | None = None) -> int:
     with CollisionWorld(resolve_scene(request.scene)) as world:
         pybullet_us = world.seconds_per_configuration(uniform(rng, lower, upper, PYBULLET_ROWS))
     pybullet_us *= 1e6
-    port = free_port()
-    server = start_server(root, port)
-    url = f"http://127.0.0.1:{port}"
     rows = []
-    try:
+    with running_service(root, quiet=True) as url:
         for binary in (False, True):
             for batch in args.batches:
                 q = uniform(rng, lower, upper, batch)
@@ -160,9 +121,6 @@ def main(argv: list[str] | None = None) -> int:
                         f"{cell['us_per_config']:8.2f} µs/config, p50 {cell['p50_ms']:.1f} ms",
                         flush=True,
                     )
-    finally:
-        server.terminate()
-        server.wait(timeout=30)
     lines = [
         "| body | batch | clients | requests | configs/s | µs/config | p50 ms | p99 ms | "
         "PyBullet µs/config | speed-up vs PyBullet |",

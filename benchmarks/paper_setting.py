@@ -1,0 +1,116 @@
+"""The paper's 21-DoF test bed shared by headline.py and beyond.py: requests, cached labels.
+
+3 Kuka arms, 25 obstacles, default arrangement, seed s = the authors' environment s; uniform
+sampling; configurations seeded by the same s. Labels are deterministic, so each (seed, train,
+test) is labelled once and cached as .npz under benchmarks/out/data.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import platform
+import statistics
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from deepcollide_core.dataset import Dataset
+from deepcollide_core.pipeline import label_request, run_training
+from deepcollide_core.registry import Registry
+from deepcollide_core.spec import TrainingRequest, resolve_scene
+
+OUT = Path(__file__).parent / "out"
+
+
+def request_for(seed: int, model: dict[str, Any], train: int, test: int) -> TrainingRequest:
+    return TrainingRequest.model_validate(
+        {
+            "scene": {"generate": {"robots": 3, "obstacles": 25, "seed": seed}},
+            "dataset": {"train": train, "test": test, "seed": seed},
+            "model": model,
+        }
+    )
+
+
+def labelled_data(request: TrainingRequest) -> dict[str, Dataset]:
+    """Both splits of a request's data, labelled once and cached."""
+    dataset = request.dataset
+    stem = f"seed{dataset.seed}-{dataset.train}-{dataset.test}-{request.scene.model_dump_json()}"
+    key = hashlib.sha256(stem.encode()).hexdigest()[:12]
+    paths = {s: OUT / "data" / f"seed{dataset.seed}-{key}-{s}.npz" for s in ("train", "test")}
+    if all(p.exists() for p in paths.values()):
+        return {split: Dataset.load_npz(p) for split, p in paths.items()}
+    paths["train"].parent.mkdir(parents=True, exist_ok=True)
+    labelled, _ = label_request(request, resolve_scene(request.scene))
+    for split, path in paths.items():
+        labelled[split].save_npz(path)
+    return labelled
+
+
+def mean_std(values: list[float], scale: float = 1.0, digits: int = 1) -> str:
+    """`mean ± std` over seeds (just the value for one seed)."""
+    scaled = [v * scale for v in values]
+    if len(scaled) == 1:
+        return f"{scaled[0]:.{digits}f}"
+    return f"{statistics.mean(scaled):.{digits}f} ± {statistics.stdev(scaled):.{digits}f}"
+
+
+def parse_args(description: str, models: list[str], argv: list[str] | None) -> argparse.Namespace:
+    """The options both scripts take; `--quick` is a 3k/1k single-seed smoke run."""
+    parser = argparse.ArgumentParser(description=description)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--train", type=int, default=30_000)
+    parser.add_argument("--test", type=int, default=5_000)
+    parser.add_argument("--models", nargs="+", default=models, choices=models)
+    parser.add_argument("--quick", action="store_true", help="3k/1k samples, seed 0 only")
+    args = parser.parse_args(argv)
+    if args.quick:
+        args.seeds, args.train, args.test = [0], 3_000, 1_000
+    return args
+
+
+def evaluate_models(
+    args: argparse.Namespace, models: dict[str, dict[str, Any]]
+) -> dict[str, list[dict[str, Any]]]:
+    """Per model name, the manifest `evaluation` of each seed: every seed is labelled once,
+    then each model is trained, evaluated and published (benchmarks/out/registry, so a re-run
+    reuses finished models)."""
+    registry = Registry(OUT / "registry")
+    results: dict[str, list[dict[str, Any]]] = {name: [] for name in args.models}
+    for seed in args.seeds:
+        began = time.perf_counter()
+        labelled = labelled_data(request_for(seed, models[args.models[0]], args.train, args.test))
+        print(
+            f"seed {seed}: {args.train} + {args.test} labels in {time.perf_counter() - began:.0f}"
+            f" s, test collision rate {labelled['test'].collision_rate:.3f}",
+            flush=True,
+        )
+        for name in args.models:
+            request = request_for(seed, models[name], args.train, args.test)
+            model_id = run_training(request, registry, labelled=labelled)
+            evaluation = registry.get_manifest(model_id)["evaluation"]
+            results[name].append(evaluation)
+            print(
+                f"  {name}: accuracy {evaluation['accuracy']:.4f}, "
+                f"train {evaluation['train_seconds']:.0f} s, model {model_id}",
+                flush=True,
+            )
+    return results
+
+
+def report(name: str, args: argparse.Namespace, text: str, results: Any) -> None:
+    """Print the table with its setting and machine; keep it as .md and the data as .json."""
+    machine = (
+        f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+        f"{torch.get_num_threads()} torch threads, torch {torch.__version__}"
+    )
+    print(f"\nseeds {args.seeds}, {args.train} train / {args.test} test, {machine}\n\n{text}")
+    OUT.mkdir(exist_ok=True)
+    (OUT / f"{name}.md").write_text(text + "\n")
+    payload = {"args": vars(args), "machine": machine, "results": results}
+    (OUT / f"{name}.json").write_text(json.dumps(payload, indent=2))
