@@ -44,19 +44,26 @@ PYBULLET_ROWS = 2000
 def run_cell(
     url: str, model_id: str, q: np.ndarray, concurrency: int, binary: bool, seconds: float
 ) -> dict[str, float]:
-    """`concurrency` clients send `q` back to back for `seconds`; every answer is checked."""
+    """`concurrency` clients send `q` back to back for `seconds`; every answer is checked.
+
+    Each client first sends one untimed request (connection, model load), then all start
+    together; throughput is configurations answered over the timed wall-clock window.
+    """
     latencies: list[float] = []
     lock = threading.Lock()
-    stop_at = time.monotonic() + seconds
+    start = threading.Barrier(concurrency + 1)
+    window: dict[str, float] = {}
     errors: list[BaseException] = []
 
     def client_loop() -> None:
         with DeepCollideClient(url, timeout=120) as client:
-            while True:
+            client.predict(model_id, q, binary=binary)
+            start.wait()
+            while time.perf_counter() < window["stop"]:
                 began = time.perf_counter()
                 try:
                     answer = client.predict(model_id, q, binary=binary)
-                except BaseException as error:
+                except Exception as error:  # reported after the cell
                     errors.append(error)
                     return
                 elapsed = time.perf_counter() - began
@@ -65,18 +72,18 @@ def run_cell(
                     return
                 with lock:
                     latencies.append(elapsed)
-                if time.monotonic() >= stop_at:
-                    return
 
-    began = time.perf_counter()
     threads = [threading.Thread(target=client_loop) for _ in range(concurrency)]
     for thread in threads:
         thread.start()
+    window["began"] = time.perf_counter()
+    window["stop"] = window["began"] + seconds
+    start.wait()
     for thread in threads:
         thread.join()
-    wall = time.perf_counter() - began
-    if errors:
-        raise RuntimeError(f"{len(errors)} client errors, first: {errors[0]!r}")
+    wall = time.perf_counter() - window["began"]
+    if errors or not latencies:
+        raise RuntimeError(f"{len(errors)} client errors, first: {errors[:1]!r}")
     configs = len(latencies) * len(q)
     ordered = sorted(latencies)
     return {
