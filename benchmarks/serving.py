@@ -51,8 +51,13 @@ def run_cell(
     """
     latencies: list[float] = []
     lock = threading.Lock()
-    start = threading.Barrier(concurrency + 1)
     window: dict[str, float] = {}
+
+    def open_window() -> None:  # runs once, when every client is warm, before any is released
+        window["began"] = time.perf_counter()
+        window["stop"] = window["began"] + seconds
+
+    start = threading.Barrier(concurrency, action=open_window)
     errors: list[BaseException] = []
 
     def client_loop() -> None:
@@ -76,9 +81,6 @@ def run_cell(
     threads = [threading.Thread(target=client_loop) for _ in range(concurrency)]
     for thread in threads:
         thread.start()
-    window["began"] = time.perf_counter()
-    window["stop"] = window["began"] + seconds
-    start.wait()
     for thread in threads:
         thread.join()
     wall = time.perf_counter() - window["began"]
