@@ -62,8 +62,13 @@ def run_cell(
 
     def client_loop() -> None:
         with DeepCollideClient(url, timeout=120) as client:
-            client.predict(model_id, q, binary=binary)
-            start.wait()
+            try:
+                client.predict(model_id, q, binary=binary)
+                start.wait()
+            except Exception as error:  # a failed warm-up breaks the barrier for everyone
+                errors.append(error)
+                start.abort()
+                return
             while time.perf_counter() < window["stop"]:
                 began = time.perf_counter()
                 try:
