@@ -83,11 +83,11 @@ def verification_band(
         upper = float(fp[rest]) if rest < fp.size else threshold
         upper = max(upper, lower)
         inside = np.searchsorted(ordered, upper, "right") - np.searchsorted(ordered, lower, "left")
-        fraction = inside / max(n, 1)
+        fraction = float(inside) / max(n, 1)
         if best is None or fraction < best[2]:
             best = (lower, upper, fraction)
     assert best is not None
-    lower, upper, fraction = best
+    lower, upper, _ = best
     return {
         "lower": lower,
         "upper": upper,

@@ -26,7 +26,7 @@ from deepcollide_core.dataset import Dataset
 from deepcollide_core.evaluation import confusion, predict_proba, time_inference
 from deepcollide_core.fastpath import choose_dtype, serving_module
 from deepcollide_core.kinematics import SceneKinematics
-from deepcollide_core.models import export_model, fit_model
+from deepcollide_core.models import CollisionModel, export_model, fit_model
 from deepcollide_core.registry import Registry
 from deepcollide_core.sampling import BLOCK_SIZE, label_rows
 from deepcollide_core.scene import Scene, StrictModel
@@ -142,7 +142,7 @@ def _finite_or_none(value: float) -> float | None:
 
 
 def evaluate(
-    model: torch.nn.Module,
+    model: CollisionModel,
     test: Dataset | None,
     validation: Dataset,
     pybullet_seconds: float,

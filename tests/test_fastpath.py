@@ -6,12 +6,12 @@ import torch
 
 from deepcollide_core.fastpath import FastDeepCollide, choose_dtype, serving_module, warm_up
 from deepcollide_core.kinematics import SceneKinematics
-from deepcollide_core.models import fit_model
+from deepcollide_core.models import CollisionModel, fit_model
 from deepcollide_core.spec import DeepCollideSpec
 from tests.helpers import one_arm_scene
 
 
-def trained(**params: object):
+def trained(**params: object) -> tuple[CollisionModel, np.ndarray]:
     kinematics = SceneKinematics.from_scene(one_arm_scene())
     rng = np.random.default_rng(0)
     q = rng.uniform(kinematics.lower.numpy(), kinematics.upper.numpy(), (256, 7))

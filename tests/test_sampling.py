@@ -1,3 +1,5 @@
+from collections.abc import Iterator
+
 import numpy as np
 import pytest
 
@@ -22,7 +24,7 @@ def rows(world: CollisionWorld, sampling: str, start: int, stop: int, seed: int 
 
 
 @pytest.fixture(scope="module")
-def world() -> CollisionWorld:
+def world() -> Iterator[CollisionWorld]:
     with CollisionWorld(one_arm_scene()) as w:
         yield w
 
