@@ -84,7 +84,7 @@ def test_recipe_learns_the_keep_out_rule(
     recipe: str, kinematics: SceneKinematics, data: dict[str, Data]
 ) -> None:
     params = DeepCollideParams(
-        recipe=recipe,  # type: ignore[arg-type]
+        recipe=recipe,
         frequencies=4,
         hidden=64,
         epochs=3,
