@@ -88,6 +88,35 @@ class FastronParams(StrictModel):
     max_support: Annotated[int, Strict(), Field(ge=1, le=1_000_000)] = 30_000
 
 
+PairFeatures = Literal["concat", "distances"]
+
+
+class CompositeParams(StrictModel):
+    """One small DeepCollide network per OR-term of the label (models/composite.py).
+
+    Each arm-vs-environment (and self-collision) term sees its own arm's link COMs; each arm
+    pair sees both arms' COMs (`pair_features="concat"`), plus the distance between every
+    link COM of one arm and every link COM of the other (`"distances"`). Every network uses
+    the clean recipe: BCE-with-logits with pos_weight β, AdamW, one-cycle schedule, reshuffled
+    batches, checkpoint on its own validation loss, early stopping. `standardize` scales each
+    network's inputs by their training mean and std; off, they stay in metres. Defaults from
+    the paper's seed-0 21-DoF scene (30k/5k): raw metres beat standardised (94.7 vs 90.5 %
+    with distances; standardised nets overfit within ~10 epochs) and "distances" beat
+    "concat" (94.7 vs 92.9 %, pair-term TPR 90 vs 79 %) at 1.5× the inference cost.
+    """
+
+    frequencies: Annotated[int, Strict(), Field(ge=0, le=32)] = 8
+    sigma: Annotated[FiniteFloat, Field(gt=0.0, le=100.0)] = 1.0
+    beta: Annotated[FiniteFloat, Field(gt=0.0, le=10_000.0)] = 1.0
+    hidden: Annotated[int, Strict(), Field(ge=8, le=4096)] = 128
+    standardize: bool = False
+    pair_features: PairFeatures = "distances"
+    epochs: Annotated[int, Strict(), Field(ge=1, le=1000)] = 30
+    batch_size: Annotated[int, Strict(), Field(ge=8, le=65_536)] = 512
+    learning_rate: Annotated[FiniteFloat, Field(gt=0.0, le=10.0)] = 1e-3
+    seed: Seed = 0
+
+
 class DeepCollideSpec(StrictModel):
     kind: Literal["deepcollide"] = "deepcollide"
     params: DeepCollideParams = DeepCollideParams()
@@ -98,7 +127,12 @@ class FastronSpec(StrictModel):
     params: FastronParams = FastronParams()
 
 
-ModelSpec = Annotated[DeepCollideSpec | FastronSpec, Field(discriminator="kind")]
+class CompositeSpec(StrictModel):
+    kind: Literal["deepcollide-composite"]
+    params: CompositeParams = CompositeParams()
+
+
+ModelSpec = Annotated[DeepCollideSpec | FastronSpec | CompositeSpec, Field(discriminator="kind")]
 
 
 class TrainingRequest(StrictModel):

@@ -22,7 +22,7 @@ import math
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import torch
@@ -86,7 +86,7 @@ def paper_validation_loss(f: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     return (f - (2.0 * y - 1.0)).abs().sum()
 
 
-def _check_data(kinematics: SceneKinematics, q: np.ndarray, y: np.ndarray, what: str) -> None:
+def check_data(kinematics: SceneKinematics, q: np.ndarray, y: np.ndarray, what: str) -> None:
     if q.ndim != 2 or q.shape[1] != kinematics.dof or y.shape != (q.shape[0],):
         raise InvalidInput(
             f"{what}: expected q (n, {kinematics.dof}) and y (n,), got {q.shape} and {y.shape}"
@@ -149,8 +149,8 @@ def train_deepcollide(
     the training draw, which for the default 0.05 is the paper's "last 5 %".
     """
     start_time = time.perf_counter()
-    _check_data(kinematics, q_train, y_train, "training set")
-    _check_data(kinematics, q_val, y_val, "validation set")
+    check_data(kinematics, q_train, y_train, "training set")
+    check_data(kinematics, q_val, y_val, "validation set")
     if q_train.shape[0] < 2 or q_val.shape[0] == 0:
         raise InvalidInput("need at least 2 training and 1 validation configurations")
     recipe = resolve_recipe(params)
@@ -183,79 +183,174 @@ def train_deepcollide(
 
             val_loss_fn = paper_validation_loss
         else:
-            optimizer = torch.optim.AdamW(
-                net.parameters(), lr=recipe.learning_rate, weight_decay=DEFAULT_WEIGHT_DECAY
-            )
-            scheduler = torch.optim.lr_scheduler.OneCycleLR(
-                optimizer,
-                max_lr=recipe.learning_rate,
-                total_steps=recipe.epochs * _steps_per_epoch(n, recipe.batch_size),
+            optimizer, scheduler = clean_optimizer(
+                net, recipe.learning_rate, recipe.epochs, n, recipe.batch_size
             )
             bce = nn.BCEWithLogitsLoss(
                 pos_weight=torch.tensor([params.beta], device=device), reduction="sum"
             )
             loss_fn = val_loss_fn = bce
 
-        history: dict[str, Any] = {
-            "recipe": asdict(recipe),
-            "seed": params.seed,
-            "device": device,
-            "threads": torch.get_num_threads(),
-            "train_loss": [],
-            "val_loss": [],
-            "val_accuracy": [],
-            "learning_rate": [],
-        }
-        best_loss, best_epoch = math.inf, 0
-        best_state: dict[str, torch.Tensor] = {}
-        for epoch in range(1, recipe.epochs + 1):
-            history["learning_rate"].append(optimizer.param_groups[0]["lr"])
-            net.train()
-            total, seen = 0.0, 0
-            for idx in _batches(n, recipe.batch_size, paper, rng):
-                xb, yb = x_train[idx], t_train[idx]
-                loss = loss_fn(net(xb), yb)
-                optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                optimizer.step()
-                if not paper:
-                    scheduler.step()
-                total += float(loss.detach())
-                seen += yb.shape[0]
-            if paper:
-                scheduler.step()
-            val_loss, val_acc = _validate(net, x_val, t_val, val_loss_fn)
-            history["train_loss"].append(total / seen)
-            history["val_loss"].append(val_loss)
-            history["val_accuracy"].append(val_acc)
-            if val_loss < best_loss:
-                best_loss, best_epoch = val_loss, epoch
-                best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
-            if progress is not None:
-                progress(epoch / recipe.epochs)
-            if recipe.early_stopping and epoch - best_epoch >= EARLY_STOPPING_PATIENCE:
-                break
-        net.load_state_dict(best_state)
-    history["best_epoch"] = best_epoch
-    history["stopped_early"] = epoch < recipe.epochs
+        loop = EpochLoop(
+            epochs=recipe.epochs,
+            batch_size=recipe.batch_size,
+            contiguous=paper,
+            schedule_per_batch=not paper,
+            patience=EARLY_STOPPING_PATIENCE if recipe.early_stopping else None,
+        )
+        checkpoint = BestState()
+        epoch, log = train_epochs(
+            net,
+            (x_train, t_train, x_val, t_val),
+            loop=loop,
+            loss_fn=loss_fn,
+            val_loss_fn=val_loss_fn,
+            optimizer=optimizer,
+            scheduler=scheduler,
+            rng=rng,
+            checkpoint=checkpoint,
+            progress=progress,
+        )
+    history: dict[str, Any] = {
+        "recipe": asdict(recipe),
+        "seed": params.seed,
+        "device": device,
+        "threads": torch.get_num_threads(),
+        **log,
+        "best_epoch": checkpoint.best_epoch,
+        "stopped_early": epoch < recipe.epochs,
+    }
     if progress is not None:
         progress(1.0)
     model = model.cpu().eval()
     return FitResult(model, time.perf_counter() - start_time, epoch, history)
 
 
+def clean_optimizer(
+    net: nn.Module, learning_rate: float, epochs: int, n: int, batch_size: int
+) -> tuple[torch.optim.Optimizer, torch.optim.lr_scheduler.LRScheduler]:
+    """The clean recipe's AdamW and its one-cycle schedule, stepped once per batch."""
+    optimizer = torch.optim.AdamW(
+        net.parameters(), lr=learning_rate, weight_decay=DEFAULT_WEIGHT_DECAY
+    )
+    scheduler = torch.optim.lr_scheduler.OneCycleLR(
+        optimizer, max_lr=learning_rate, total_steps=epochs * _steps_per_epoch(n, batch_size)
+    )
+    return optimizer, scheduler
+
+
+class Checkpoint(Protocol):
+    """What to keep of the weights: told every epoch's validation loss, restores the best."""
+
+    @property
+    def best_epoch(self) -> int:
+        """The last epoch that improved anything (early stopping counts from it)."""
+        ...
+
+    def offer(self, net: nn.Module, epoch: int, val_loss: torch.Tensor) -> None: ...
+
+    def restore(self, net: nn.Module) -> None: ...
+
+
+class BestState:
+    """One network: the whole state of the epoch with the lowest validation loss."""
+
+    def __init__(self) -> None:
+        self.best_loss = math.inf
+        self.best_epoch = 0
+        self.state: dict[str, torch.Tensor] = {}
+
+    def offer(self, net: nn.Module, epoch: int, val_loss: torch.Tensor) -> None:
+        if float(val_loss) < self.best_loss:
+            self.best_loss, self.best_epoch = float(val_loss), epoch
+            self.state = {k: v.detach().clone() for k, v in net.state_dict().items()}
+
+    def restore(self, net: nn.Module) -> None:
+        net.load_state_dict(self.state)
+
+
+@dataclass(frozen=True)
+class EpochLoop:
+    """How `train_epochs` walks the data."""
+
+    epochs: int
+    batch_size: int
+    contiguous: bool  # the paper's fixed batches (only their order is shuffled)
+    schedule_per_batch: bool  # step the scheduler after every batch, else after every epoch
+    patience: int | None  # early stopping after this many epochs without improvement
+
+
+LossFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+TrainingData = tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]
+
+
+def train_epochs(
+    net: nn.Module,
+    data: TrainingData,
+    *,
+    loop: EpochLoop,
+    loss_fn: LossFn,
+    val_loss_fn: LossFn,
+    optimizer: torch.optim.Optimizer,
+    scheduler: torch.optim.lr_scheduler.LRScheduler,
+    rng: np.random.Generator,
+    checkpoint: Checkpoint,
+    progress: Progress | None = None,
+) -> tuple[int, dict[str, list[Any]]]:
+    """The epoch loop every network shares: train, validate on the full set, checkpoint, stop.
+
+    `data` is (x_train, t_train, x_val, t_val), rows = samples. `loss_fn` gives a batch's
+    summed loss; `val_loss_fn` the summed validation loss per output — a scalar for one
+    network, (G,) for G stacked ones — and `checkpoint` decides what to keep from it. Returns
+    (epochs run, per-epoch history); the checkpoint's weights are restored into `net`.
+    """
+    x_train, t_train, x_val, t_val = data
+    history: dict[str, list[Any]] = {
+        "train_loss": [],
+        "val_loss": [],
+        "val_accuracy": [],
+        "learning_rate": [],
+    }
+    n = x_train.shape[0]
+    epoch = 0
+    for epoch in range(1, loop.epochs + 1):
+        history["learning_rate"].append(optimizer.param_groups[0]["lr"])
+        net.train()
+        total, seen = 0.0, 0
+        for idx in _batches(n, loop.batch_size, loop.contiguous, rng):
+            xb, yb = x_train[idx], t_train[idx]
+            loss = loss_fn(net(xb), yb)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            if loop.schedule_per_batch:
+                scheduler.step()
+            total += float(loss.detach())
+            seen += yb.shape[0]
+        if not loop.schedule_per_batch:
+            scheduler.step()
+        val_loss, val_acc = _validate(net, x_val, t_val, val_loss_fn)
+        history["train_loss"].append(total / seen)
+        history["val_loss"].append(val_loss.tolist())
+        history["val_accuracy"].append(val_acc.tolist())
+        checkpoint.offer(net, epoch, val_loss)
+        if progress is not None:
+            progress(epoch / loop.epochs)
+        if loop.patience is not None and epoch - checkpoint.best_epoch >= loop.patience:
+            break
+    checkpoint.restore(net)
+    return epoch, history
+
+
 @torch.no_grad()
 def _validate(
-    net: nn.Module,
-    x: torch.Tensor,
-    y: torch.Tensor,
-    loss_fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
-) -> tuple[float, float]:
-    """(mean loss per sample, accuracy) over the whole validation set, BN in eval mode."""
+    net: nn.Module, x: torch.Tensor, y: torch.Tensor, loss_fn: LossFn
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(mean loss per sample, accuracy) per output over the whole validation set, BN in eval."""
     net.eval()
     f = torch.cat([net(x[i : i + EVAL_BATCH]) for i in range(0, x.shape[0], EVAL_BATCH)])
-    accuracy = float(((f > 0).float() == y).float().mean())
-    return float(loss_fn(f, y)) / y.shape[0], accuracy
+    accuracy = ((f > 0).float() == y).float().mean(dim=0)
+    return loss_fn(f, y).double() / y.shape[0], accuracy
 
 
 def train_fastron(
@@ -274,8 +369,8 @@ def train_fastron(
     scored for the history, not used for selection.
     """
     start_time = time.perf_counter()
-    _check_data(kinematics, q_train, y_train, "training set")
-    _check_data(kinematics, q_val, y_val, "validation set")
+    check_data(kinematics, q_train, y_train, "training set")
+    check_data(kinematics, q_val, y_val, "validation set")
     features = FeatureMap(kinematics, "fk")
     with torch.no_grad():
         x = features(torch.from_numpy(q_train).to(torch.float64)).numpy()

@@ -23,10 +23,11 @@ from torch import nn
 
 from deepcollide_core.errors import IncompatibleModel
 from deepcollide_core.kinematics import SceneKinematics
+from deepcollide_core.models.composite import CompositeConfig, CompositeHead, train_composite
 from deepcollide_core.models.deepcollide import DeepCollideConfig, DeepCollideNet
 from deepcollide_core.models.fastron import FastronKernel
 from deepcollide_core.models.features import FeatureMap
-from deepcollide_core.spec import DeepCollideSpec, FastronSpec
+from deepcollide_core.spec import CompositeSpec, DeepCollideSpec, FastronSpec
 
 __all__ = [
     "MODEL_FORMAT",
@@ -38,9 +39,13 @@ __all__ = [
     "import_model",
 ]
 
-ModelKind = Literal["deepcollide", "fastron"]
+ModelKind = Literal["deepcollide", "fastron", "deepcollide-composite"]
+MODEL_KINDS = ("deepcollide", "fastron", "deepcollide-composite")
 MODEL_FORMAT = 1  # bump when the config layout or tensor naming changes
 _KINEMATICS_PREFIX = "features.kinematics."
+
+
+Head = DeepCollideNet | FastronKernel | CompositeHead
 
 
 class CollisionModel(nn.Module):
@@ -50,7 +55,7 @@ class CollisionModel(nn.Module):
         self,
         kind: ModelKind,
         features: FeatureMap,
-        head: DeepCollideNet | FastronKernel,
+        head: Head,
         params: dict[str, Any],
     ) -> None:
         super().__init__()
@@ -71,7 +76,7 @@ class CollisionModel(nn.Module):
         return self.head(self.features(q))
 
     def head_config(self) -> dict[str, Any]:
-        if isinstance(self.head, DeepCollideNet):
+        if isinstance(self.head, DeepCollideNet | CompositeHead):
             return self.head.config.to_dict()
         support = self.head.support
         return {
@@ -92,23 +97,42 @@ class FitResult:
 
 
 def fit_model(
-    spec: DeepCollideSpec | FastronSpec,
+    spec: DeepCollideSpec | FastronSpec | CompositeSpec,
     kinematics: SceneKinematics,
     q_train: np.ndarray,
     y_train: np.ndarray,
     q_val: np.ndarray,
     y_val: np.ndarray,
     *,
+    terms_train: np.ndarray | None = None,
+    terms_val: np.ndarray | None = None,
+    term_names: list[str] | None = None,
     progress: Callable[[float], None] | None = None,
     device: str = "cpu",
 ) -> FitResult:
     """Train the model a spec asks for. q: float64 radians (n, dof); y: uint8 0/1 (n,).
 
-    `progress` receives the fraction of this fit done (0..1).
+    `terms_*` (n, T) uint8 and `term_names` are the per-term labels (`Dataset.terms`): the
+    composite model needs them (InvalidInput without), the others ignore them. `progress`
+    receives the fraction of this fit done (0..1).
     """
     # Imported here because `training` builds on the classes of this module.
     from deepcollide_core import training
 
+    if isinstance(spec, CompositeSpec):
+        return train_composite(
+            spec.params,
+            kinematics,
+            q_train,
+            y_train,
+            q_val,
+            y_val,
+            terms_train=terms_train,
+            terms_val=terms_val,
+            term_names=term_names,
+            progress=progress,
+            device=device,
+        )
     if isinstance(spec, FastronSpec):
         return training.train_fastron(
             spec.params, kinematics, q_train, y_train, q_val, y_val, progress=progress
@@ -142,20 +166,26 @@ def _build(config: dict[str, Any]) -> CollisionModel:
     kind = config.get("kind")
     if config.get("format") != MODEL_FORMAT:
         raise IncompatibleModel(f"model format {config.get('format')!r}, expected {MODEL_FORMAT}")
-    if kind not in ("deepcollide", "fastron"):
+    if kind not in MODEL_KINDS:
         raise IncompatibleModel(f"unknown model kind {kind!r}")
     try:
         kinematics = SceneKinematics.from_config(config["kinematics"])
         features = FeatureMap(kinematics, **config["features"])
-        head: DeepCollideNet | FastronKernel = (
-            DeepCollideNet(DeepCollideConfig(**config["head"]))
-            if kind == "deepcollide"
-            else FastronKernel(**config["head"])
-        )
+        head: Head
+        if kind == "deepcollide":
+            head = DeepCollideNet(DeepCollideConfig(**config["head"]))
+        elif kind == "fastron":
+            head = FastronKernel(**config["head"])
+        else:
+            head = CompositeHead(CompositeConfig.from_dict(config["head"]))
+            head.check_kinematics(kinematics)
         params = dict(config["params"])
     except (KeyError, TypeError, ValueError) as exc:
         raise IncompatibleModel(f"model config cannot be built: {exc!r}") from exc
-    head_in = head.config.in_dim if isinstance(head, DeepCollideNet) else head.support.shape[1]
+    if isinstance(head, CompositeHead):
+        head_in = head.in_dim
+    else:
+        head_in = head.config.in_dim if isinstance(head, DeepCollideNet) else head.support.shape[1]
     if head_in != features.out_dim:
         raise IncompatibleModel(
             f"head takes {head_in} features, feature map gives {features.out_dim}"
