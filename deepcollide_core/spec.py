@@ -61,7 +61,7 @@ class DeepCollideParams(StrictModel):
     `recipe="paper"`: L1 loss on ±1 targets with β on colliding samples, SGD 1e-3 momentum 0.9,
     cosine schedule, 50 epochs, batch 512, output BatchNorm. `recipe="default"`: BCE-with-logits
     with pos_weight β, AdamW, one-cycle schedule, reshuffled batches, checkpoint on the full
-    validation loss, standardised features, no output BatchNorm. `None` means "the recipe's value".
+    validation loss, no output BatchNorm. `None` means "the recipe's value".
     """
 
     frequencies: Annotated[int, Strict(), Field(ge=0, le=32)] = 12
@@ -73,6 +73,8 @@ class DeepCollideParams(StrictModel):
     positional_encoding: bool = True
     skip: bool = True
     output_bn: bool | None = None
+    standardize: bool = False
+    """Standardise the features (mean 0, std 1) before the Fourier encoding."""
     epochs: Annotated[int, Strict(), Field(ge=1, le=1000)] | None = None
     batch_size: Annotated[int, Strict(), Field(ge=8, le=65_536)] = 512
     learning_rate: Annotated[FiniteFloat, Field(gt=0.0, le=10.0)] | None = None

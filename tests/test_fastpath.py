@@ -30,6 +30,7 @@ def trained(**params: object) -> tuple[CollisionModel, np.ndarray]:
         {"skip": False},
         {"positional_encoding": False},
         {"output_bn": True, "features": "joints"},
+        {"standardize": True},
     ],
 )
 def test_folded_network_matches_the_trained_one(params: dict) -> None:

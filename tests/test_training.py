@@ -72,11 +72,18 @@ def test_recipe_defaults_and_overrides() -> None:
     assert (clean.epochs, clean.output_bn, clean.standardize, clean.early_stopping) == (
         30,
         False,
+        False,
+        True,
+    )
+    custom = resolve_recipe(
+        DeepCollideParams(epochs=3, learning_rate=0.01, output_bn=True, standardize=True)
+    )
+    assert (custom.epochs, custom.learning_rate, custom.output_bn, custom.standardize) == (
+        3,
+        0.01,
         True,
         True,
     )
-    custom = resolve_recipe(DeepCollideParams(epochs=3, learning_rate=0.01, output_bn=True))
-    assert (custom.epochs, custom.learning_rate, custom.output_bn) == (3, 0.01, True)
 
 
 @pytest.mark.parametrize("recipe", ["default", "paper"])
