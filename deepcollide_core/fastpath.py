@@ -19,6 +19,14 @@ import torch
 from torch import nn
 
 from deepcollide_core.models import CollisionModel
+from deepcollide_core.models.composite import (
+    BN_EPS,
+    CompositeHead,
+    StackedBatchNorm,
+    StackedLinear,
+    TermGroup,
+    or_logit,
+)
 from deepcollide_core.models.deepcollide import DeepCollideNet, FourierEncoding
 
 BF16_ACCURACY_TOLERANCE = 0.001
@@ -107,10 +115,89 @@ class FastDeepCollide(nn.Module):
         return torch.addmm(self.out_b, h, self.out_w).squeeze(1).float()
 
 
+def _fold_stacked(block: nn.Sequential) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """(W (G, in, out), b (G, 1, out)) of every StackedLinear, folded with the BatchNorm after
+    it — the stacked twin of `_affine_layers`."""
+    modules = list(block)
+    layers = []
+    for i, module in enumerate(modules):
+        if not isinstance(module, StackedLinear):
+            continue
+        weight, bias = module.weight.detach().double(), module.bias.detach().double()
+        norm = modules[i + 1] if i + 1 < len(modules) else None
+        if isinstance(norm, StackedBatchNorm):
+            scale = norm.weight.detach().double() * torch.rsqrt(norm.running_var.double() + BN_EPS)
+            weight = weight * scale
+            bias = (bias - norm.running_mean.double()) * scale + norm.bias.detach().double()
+        layers.append((weight, bias))
+    return layers
+
+
+class FastTermGroup(nn.Module):
+    """A TermGroup for inference: BatchNorm folded, skip weight split, products in `dtype`."""
+
+    def __init__(self, group: TermGroup, dtype: torch.dtype) -> None:
+        super().__init__()
+        self.group = group  # its `inputs` gathers the term columns; its standardisation stays
+        self.dtype = dtype
+        encoded = group.config.encoded_dim
+        block1, block2 = _fold_stacked(group.block1), _fold_stacked(group.block2)
+        first_w, first_b = block2[0]
+        params = [*block1, (first_w[:, :encoded], first_b), (first_w[:, encoded:], first_b)]
+        params += block2[1:]
+        self.weights = nn.ParameterList(nn.Parameter(w.to(dtype), False) for w, _ in params)
+        self.biases = nn.ParameterList(nn.Parameter(b.to(dtype), False) for _, b in params)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Raw inputs (n, G, in_dim) → logits (n, G)."""
+        group, w, b = self.group, self.weights, self.biases
+        if group.standardize:
+            x = (x - group.mean) / group.std
+        n = x.shape[0]
+        x = x.transpose(0, 1)
+        e = group.encoding(x.reshape(group.size * n, -1)).reshape(group.size, n, -1)
+        e = e.to(self.dtype)
+        h = e
+        for i in range(3):
+            h = torch.baddbmm(b[i], h, w[i]).relu_()
+        h = torch.baddbmm(b[3], e, w[3]).baddbmm_(h, w[4]).relu_()
+        h = torch.baddbmm(b[5], h, w[5]).relu_()
+        return torch.baddbmm(b[6], h, w[6]).squeeze(2).T.float()
+
+
+class FastComposite(nn.Module):
+    """q (n, dof) → OR logit (n,) with every term group on the fast path."""
+
+    def __init__(self, model: CollisionModel, dtype: torch.dtype) -> None:
+        super().__init__()
+        head = model.head
+        assert isinstance(head, CompositeHead)
+        self.features = model.features
+        self.head = head
+        self.groups = nn.ModuleList(FastTermGroup(g, dtype) for g in head.term_groups)
+
+    def forward(self, q: torch.Tensor) -> torch.Tensor:
+        features = self.features(q.float())
+        n = features.shape[0]
+        parts = [
+            fast(group.inputs(features))
+            for fast, group in zip(self.groups, self.head.term_groups, strict=True)
+        ]
+        parts.append(self.head.constant_logits.expand(n, -1))
+        return or_logit(torch.cat(parts, dim=1)[:, self.head.order])
+
+
+def has_fast_path(model: CollisionModel) -> bool:
+    return isinstance(model.head, DeepCollideNet | CompositeHead)
+
+
 def serving_module(model: CollisionModel, dtype_name: str = "float32") -> nn.Module:
-    """What a predictor runs: the fast path for DeepCollide, the model itself otherwise."""
+    """What a predictor runs: the fast path for DeepCollide kinds, the model itself otherwise."""
+    dtype = getattr(torch, dtype_name)
     if isinstance(model.head, DeepCollideNet):
-        return FastDeepCollide(model, getattr(torch, dtype_name)).eval()
+        return FastDeepCollide(model, dtype).eval()
+    if isinstance(model.head, CompositeHead):
+        return FastComposite(model, dtype).eval()
     return model.eval()
 
 
@@ -131,7 +218,7 @@ def choose_dtype(model: CollisionModel, q: np.ndarray, y: np.ndarray) -> dict[st
     bfloat16 wins only when it is faster here *and* its accuracy stays within tolerance; the
     figures are stored so the choice can be audited.
     """
-    if not isinstance(model.head, DeepCollideNet) or len(q) == 0:
+    if not has_fast_path(model) or len(q) == 0:
         return {"dtype": "float32", "reason": "no fast path for this model kind"}
     tensor = torch.from_numpy(np.ascontiguousarray(q, dtype=np.float32))
     report: dict[str, Any] = {"batch_size": min(len(q), TIMING_BATCH)}

@@ -243,3 +243,17 @@ def test_run_training_publishes_a_model_the_predictor_serves(tmp_path: Path) -> 
     q = np.random.default_rng(1).uniform(predictor.lower, predictor.upper, size=(40, 14))
     p = predictor.predict_proba(q)
     assert p.shape == (40,) and p.dtype == np.float32 and ((p >= 0) & (p <= 1)).all()
+
+
+def test_fast_path_answers_like_the_trained_composite(
+    near: tuple[SceneKinematics, Splits], trained: FitResult
+) -> None:
+    from deepcollide_core.fastpath import FastComposite, serving_module
+
+    q = torch.from_numpy(near[1][2].q).float()
+    with torch.inference_mode():
+        expected = trained.model(q)
+        folded = FastComposite(trained.model, torch.float32)(q)
+        bf16 = serving_module(trained.model, "bfloat16")(q)
+    assert torch.allclose(folded, expected, atol=1e-3, rtol=1e-3)
+    assert ((bf16 > 0) == (expected > 0)).float().mean() > 0.95
