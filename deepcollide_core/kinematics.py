@@ -41,6 +41,12 @@ def rotation_from_quaternion(q: tuple[float, float, float, float]) -> np.ndarray
     )
 
 
+def _skew(axis: np.ndarray) -> np.ndarray:
+    """K with K·v = axis × v."""
+    x, y, z = axis
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
 class RobotChain:
     """One arm: base pose plus its joints in PyBullet link order."""
 
@@ -90,6 +96,7 @@ class SceneKinematics(nn.Module):
     lower: torch.Tensor
     upper: torch.Tensor
     origin_rot: torch.Tensor
+    chain_mats: torch.Tensor
     origin_pos: torch.Tensor
     axes: torch.Tensor
     coms: torch.Tensor
@@ -133,6 +140,11 @@ class SceneKinematics(nn.Module):
         self._kinds = kinds
         f64 = torch.float64
         self.register_buffer("origin_rot", torch.tensor(np.array(origin_rot), dtype=f64))
+        chain_mats = []
+        for rot, axis, kind in zip(origin_rot, axes, kinds, strict=True):
+            skew = np.zeros((3, 3)) if kind in ("fixed", "prismatic") else _skew(axis)
+            chain_mats.append(np.concatenate([rot, rot @ skew, rot @ skew @ skew], axis=1))
+        self.register_buffer("chain_mats", torch.tensor(np.array(chain_mats), dtype=f64))
         self.register_buffer("origin_pos", torch.tensor(np.array(origin_pos), dtype=f64))
         self.register_buffer("axes", torch.tensor(np.array(axes), dtype=f64))
         self.register_buffer("coms", torch.tensor(np.array(coms), dtype=f64))
@@ -165,36 +177,38 @@ class SceneKinematics(nn.Module):
         return slice(start, start + 3 * self._link_counts[robot])
 
     def link_frames(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """World rotation (n, L, 3, 3) and origin (n, L, 3) of every link frame."""
-        n = q.shape[0]
+        """World rotation (n, L, 3, 3) and origin (n, L, 3) of every link frame.
+
+        A revolute link's rotation is R_parent · O · (I + sin q·K + (1 − cos q)·K²) (Rodrigues
+        with the axis' skew matrix K), computed as ONE product of R_parent, flattened to
+        (n·3, 3), with the constant [O | O·K | O·K²]: batched 3×3 products are slow, a
+        (n·3, 3) × (3, 9) matrix product is not.
+        """
         dtype = q.dtype
-        eye = torch.eye(3, dtype=dtype, device=q.device)
+        chain = self.chain_mats.to(dtype)  # (L, 3, 9)
+        offsets = self.origin_pos.to(dtype)  # (L, 3)
+        axes = self.axes.to(dtype)
+        sin, cos = torch.sin(q), 1.0 - torch.cos(q)
         rots: list[torch.Tensor] = []
         poss: list[torch.Tensor] = []
         for link, parent in enumerate(self._parents):
             if parent < 0:
-                p_rot = self.base_rot[-1 - parent].to(dtype).expand(n, 3, 3)
-                p_pos = self.base_pos[-1 - parent].to(dtype).expand(n, 3)
+                p_rot = self.base_rot[-1 - parent].to(dtype)[None]  # (1, 3, 3), broadcasts
+                p_pos = self.base_pos[-1 - parent].to(dtype)[None]
             else:
                 p_rot, p_pos = rots[parent], poss[parent]
-            o_rot = self.origin_rot[link].to(dtype)
-            rot = p_rot @ o_rot
-            pos = p_pos + p_rot @ self.origin_pos[link].to(dtype)
+            products = (p_rot.reshape(-1, 3) @ chain[link]).reshape(-1, 3, 9)
+            rot = products[:, :, 0:3]
+            pos = p_pos + (p_rot.reshape(-1, 3) @ offsets[link]).reshape(-1, 3)
             column = self._columns[link]
-            if column >= 0:
-                angle = q[:, column]
-                axis = self.axes[link].to(dtype)
-                if self._kinds[link] == "prismatic":
-                    pos = pos + (rot @ axis) * angle[:, None]
-                else:
-                    k = torch.zeros(3, 3, dtype=dtype, device=q.device)
-                    k[0, 1], k[0, 2], k[1, 2] = -axis[2], axis[1], -axis[0]
-                    k = k - k.T
-                    s = torch.sin(angle)[:, None, None]
-                    c = torch.cos(angle)[:, None, None]
-                    rot = rot @ (eye + s * k + (1 - c) * (k @ k))
-            rots.append(rot)
-            poss.append(pos)
+            if column >= 0 and self._kinds[link] == "prismatic":
+                pos = pos + (rot.reshape(-1, 3) @ axes[link]).reshape(-1, 3) * q[:, column, None]
+            elif column >= 0:
+                s = sin[:, column, None, None]
+                c = cos[:, column, None, None]
+                rot = rot + s * products[:, :, 3:6] + c * products[:, :, 6:9]
+            rots.append(rot.expand(q.shape[0], 3, 3))
+            poss.append(pos.expand(q.shape[0], 3))
         return torch.stack(rots, dim=1), torch.stack(poss, dim=1)
 
     def forward(self, q: torch.Tensor) -> torch.Tensor:
