@@ -95,7 +95,6 @@ class SceneKinematics(nn.Module):
 
     lower: torch.Tensor
     upper: torch.Tensor
-    origin_rot: torch.Tensor
     chain_mats: torch.Tensor
     origin_pos: torch.Tensor
     axes: torch.Tensor
@@ -139,7 +138,6 @@ class SceneKinematics(nn.Module):
         self._columns = columns
         self._kinds = kinds
         f64 = torch.float64
-        self.register_buffer("origin_rot", torch.tensor(np.array(origin_rot), dtype=f64))
         chain_mats = []
         for rot, axis, kind in zip(origin_rot, axes, kinds, strict=True):
             skew = np.zeros((3, 3)) if kind in ("fixed", "prismatic") else _skew(axis)
