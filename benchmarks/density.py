@@ -59,7 +59,14 @@ def build(quick: bool) -> Study:
 def plot(study: Study, rows: list[dict[str, Any]]) -> list[Figure]:
     best, fixed = studies.select(rows, study.group_by)
     fig, (acc, rates) = studies.figure(2, study.title + " — test set")
-    studies.scatter(acc, best, "test_collision_rate", "accuracy", scale=(100.0, 100.0))
+    studies.scatter(
+        acc,
+        best,
+        "test_collision_rate",
+        "accuracy",
+        scale=(100.0, 100.0),
+        what="chosen on validation",
+    )
     for row in fixed:
         color, marker = studies.style(row["series"])
         acc.scatter(row["test_collision_rate"] * 100, row["accuracy"] * 100, marker="x", c=color)
@@ -68,7 +75,9 @@ def plot(study: Study, rows: list[dict[str, Any]]) -> list[Figure]:
     acc.set_xlabel("test collision rate % (one point per environment)")
     acc.set_ylabel("test accuracy % (o: chosen on validation, x: fixed)")
     acc.legend(fontsize=7)
-    studies.scatter(rates, best, "test_collision_rate", "tpr", scale=(100.0, 100.0))
+    studies.scatter(
+        rates, best, "test_collision_rate", "tpr", scale=(100.0, 100.0), what="chosen on validation"
+    )
     for row in best:
         color, _ = studies.style(row["series"])
         rates.scatter(row["test_collision_rate"] * 100, row["tnr"] * 100, marker="v", c=color)

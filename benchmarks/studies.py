@@ -275,8 +275,9 @@ def scatter(
     chosen: Sequence[dict[str, Any]] = (),
     *,
     scale: tuple[float, float] = (1.0, 100.0),
+    what: str = "all configs",
 ) -> None:
-    """Every configuration's test point per series; the validation-chosen ones ringed."""
+    """Every row's test point per series (`what` they are); the `chosen` ones ringed."""
     for series in dict.fromkeys(r["series"] for r in rows):
         color, marker = style(series)
         points = [(r[x], r[y]) for r in rows if r["series"] == series and r[x] is not None]
@@ -286,7 +287,7 @@ def scatter(
             c=color,
             marker=marker,
             alpha=0.55,
-            label=f"{series} (all configs)",
+            label=f"{series} ({what})",
         )
     for row in chosen:
         color, marker = style(row["series"])

@@ -18,12 +18,12 @@ from fastapi import FastAPI
 from deepcollide_core import __version__
 from deepcollide_core.registry import Registry
 from service.deps import ServiceState, key_digest
-from service.errors import install_error_handlers
+from service.errors import error_responses, install_error_handlers
 from service.jobs import InProcessJobBackend, JobBackend, RQJobBackend
 from service.metrics import ServiceMetrics
 from service.middleware import BodyLimitMiddleware, ResponseCounterMiddleware
 from service.model_cache import ModelCache
-from service.routes import jobs, models, ops, predict, scenes
+from service.routes import jobs, models, ops, predict, scenes, sweeps
 from service.settings import ServiceSettings
 
 
@@ -68,10 +68,11 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
         version=__version__,
         summary="Learned collision detection for robot arms: train per scene, predict in batches.",
         lifespan=lifespan,
+        responses=error_responses(413),  # BodyLimitMiddleware guards every route
     )
     install_error_handlers(app, settings.retry_after_s)
     app.add_middleware(BodyLimitMiddleware, max_body_bytes=settings.max_body_bytes)
     app.add_middleware(ResponseCounterMiddleware, metrics=metrics)  # outermost: sees every 413
-    for module in (scenes, jobs, models, predict, ops):
+    for module in (scenes, jobs, models, predict, ops, sweeps):
         app.include_router(module.router)
     return app
