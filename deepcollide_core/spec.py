@@ -8,9 +8,10 @@ of a silently ignored setting. A request's content hash is its model id: the sam
 from __future__ import annotations
 
 import hashlib
+import math
 from typing import Annotated, Literal
 
-from pydantic import Field, Strict
+from pydantic import Field, Strict, model_validator
 
 from deepcollide_core.scene import FiniteFloat, GenerateSpec, Scene, StrictModel
 
@@ -32,13 +33,53 @@ SceneSource = GeneratedScene | Scene
 Sampling = Literal["uniform", "rejection", "combo"]
 
 
+class BudgetSpec(StrictModel):
+    """Label in growing rounds until a time or accuracy budget is met (deepcollide_core/budget.py).
+
+    The first round is `DatasetSpec.train` rows; each later round grows the training set by
+    `growth`×, up to `max_train`, and the model is retrained from scratch on it. Every round is
+    scored on the same validation rows: the last `validation_fraction` of the first, uniform
+    round. Labeling stops at the first of: validation accuracy ≥ `target_accuracy`; the next
+    round predicted (the last round's cost scaled by its size) to end past `seconds` of
+    labeling + training; a round improving validation accuracy by less than `plateau` (None:
+    never); `max_train` reached. The first round always runs; the best round on validation
+    is kept.
+
+    `active` (Fastron's idea, for networks): `active_fraction` of each later round's new rows
+    go where the current model is unsure — the uniform candidates with the smallest |p − 0.5|,
+    and Gaussian perturbations (std `perturbation` radians, clipped to the joint limits) of
+    the training rows it gets wrong; the rest are the next uniform rows. The test split stays
+    uniform.
+
+    A `seconds` budget makes the model depend on the machine's speed and load. The model id is
+    still the request's hash, so re-running a request returns the model published first and
+    publishes nothing new.
+    """
+
+    seconds: Annotated[FiniteFloat, Field(gt=0.0, le=7 * 86_400.0)] | None = None
+    target_accuracy: Annotated[FiniteFloat, Field(gt=0.0, le=1.0)] | None = None
+    max_train: Annotated[int, Strict(), Field(ge=10, le=MAX_TRAIN_SAMPLES)] = 100_000
+    growth: Annotated[FiniteFloat, Field(ge=1.1, le=10.0)] = 2.0
+    plateau: Annotated[FiniteFloat, Field(ge=0.0, lt=1.0)] | None = 0.002
+    active: bool = False
+    active_fraction: Annotated[FiniteFloat, Field(gt=0.0, le=1.0)] = 0.5
+    perturbation: Annotated[FiniteFloat, Field(gt=0.0, le=math.pi)] = 0.1
+
+    @model_validator(mode="after")
+    def _has_a_limit(self) -> BudgetSpec:
+        if self.seconds is None and self.target_accuracy is None:
+            raise ValueError("a budget needs `seconds`, `target_accuracy` or both")
+        return self
+
+
 class DatasetSpec(StrictModel):
     """How many labelled configurations to draw, and how.
 
     `rejection` keeps only configurations whose deepest robot–obstacle penetration is at most
     `max_penetration` × the obstacle's size (cube edge or sphere diameter); `combo` draws half
     uniform, half rejection. `self_collision` and `floor` add those contacts to the label
-    (both off: the paper's rule).
+    (both off: the paper's rule). With a `budget`, `train` is the first round's size. An unset
+    budget is left out of the request's JSON, so requests without one keep their model ids.
     """
 
     train: Annotated[int, Strict(), Field(ge=10, le=MAX_TRAIN_SAMPLES)] = 30_000
@@ -49,6 +90,16 @@ class DatasetSpec(StrictModel):
     max_penetration: Annotated[FiniteFloat, Field(gt=0.0, le=1.0)] = 0.075
     self_collision: bool = False
     floor: bool = False
+    budget: BudgetSpec | None = Field(default=None, exclude_if=lambda budget: budget is None)
+
+    @model_validator(mode="after")
+    def _first_round_fits_the_budget(self) -> DatasetSpec:
+        if self.budget is not None and self.budget.max_train < self.train:
+            raise ValueError(
+                f"budget.max_train ({self.budget.max_train}) is below train, the first round "
+                f"({self.train})"
+            )
+        return self
 
 
 Recipe = Literal["default", "paper"]
@@ -146,8 +197,12 @@ class TrainingRequest(StrictModel):
 
     @property
     def model_id(self) -> str:
-        """Content hash of the request: the id its model is published under."""
-        canonical = self.model_dump_json()
+        """Content hash of the request: the id its model is published under.
+
+        Fields left at their defaults are not hashed, so adding a new optional setting in a
+        later version keeps the ids (and the published models) of existing requests.
+        """
+        canonical = self.model_dump_json(exclude_defaults=True)
         return "m-" + hashlib.sha256(canonical.encode()).hexdigest()[:16]
 
 

@@ -65,10 +65,13 @@ def test_in_process_backend_runs_the_pipeline(tmp_path: Path) -> None:
         job_id=job_id, status="finished", stage="done", progress=1.0, model_id=request.model_id
     )
     assert history[0].model_id == request.model_id  # reserved at submission
-    stages = [info.stage for info in history]
-    assert "training" in stages
+    # A tiny job can pass a whole stage between two polls, so only check that what was seen
+    # is the pipeline's stages, in order, with progress in between 0 and 1.
+    stages = [info.stage for info in history if info.stage is not None]
+    order = ["labeling", "training", "evaluating", "publishing", "done"]
+    assert [order.index(stage) for stage in stages] == sorted(order.index(s) for s in stages)
     progress = [info.progress for info in history]
-    assert progress == sorted(progress)
+    assert progress == sorted(progress) and any(0 < p < 1 for p in progress)
     assert Registry(tmp_path).get_manifest(request.model_id)["job_id"] == job_id
     assert backend.queued_count() == 0 and backend.ping()
     with pytest.raises(NotFound):
