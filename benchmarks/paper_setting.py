@@ -14,14 +14,19 @@ import os
 import platform
 import statistics
 import time
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 import torch
 
 from deepcollide_core.dataset import Dataset
-from deepcollide_core.pipeline import label_request, run_training
+from deepcollide_core.evaluation import time_inference
+from deepcollide_core.fastpath import serving_module
+from deepcollide_core.models import import_model
+from deepcollide_core.pipeline import PYBULLET_TIMING_ROWS, label_request, run_training
 from deepcollide_core.registry import Registry
+from deepcollide_core.simulation import CollisionWorld
 from deepcollide_core.spec import TrainingRequest, resolve_scene
 
 OUT = Path(__file__).parent / "out"
@@ -79,7 +84,9 @@ def evaluate_models(
 ) -> dict[str, list[dict[str, Any]]]:
     """Per model name, the manifest `evaluation` of each seed: every seed is labelled once,
     then each model is trained, evaluated and published (benchmarks/out/registry, so a re-run
-    reuses finished models)."""
+    reuses finished models). Timings are then measured again, all models and PyBullet back to
+    back in one phase after training (`retime`): a re-run on an idle machine gives clean
+    speed figures without retraining."""
     registry = Registry(OUT / "registry")
     results: dict[str, list[dict[str, Any]]] = {name: [] for name in args.models}
     for seed in args.seeds:
@@ -100,7 +107,36 @@ def evaluate_models(
                 f"train {evaluation['train_seconds']:.0f} s, model {model_id}",
                 flush=True,
             )
+    retime(args, models, results, registry)
     return results
+
+
+def retime(
+    args: argparse.Namespace,
+    models: dict[str, dict[str, Any]],
+    results: dict[str, list[dict[str, Any]]],
+    registry: Registry,
+) -> None:
+    """Measure every model (served and float32 eager, batch 5 000, FK included) and PyBullet
+    on each seed's test configurations now, replacing the figures recorded at training."""
+    for index, seed in enumerate(args.seeds):
+        first = request_for(seed, models[args.models[0]], args.train, args.test)
+        test = labelled_data(first)["test"]
+        with CollisionWorld(resolve_scene(first.scene)) as world:
+            pybullet = world.seconds_per_configuration(test.q[:PYBULLET_TIMING_ROWS])
+        for name in args.models:
+            model_id = request_for(seed, models[name], args.train, args.test).model_id
+            tensors, manifest = registry.load_model(model_id)
+            model = import_model(tensors, manifest["model_config"])
+            evaluation = results[name][index]
+            served = serving_module(model, evaluation["serving_dtype"]["dtype"])
+            timings = {
+                "cpu": time_inference(served, test.q),
+                "cpu_eager_float32": time_inference(model, test.q),
+            }
+            evaluation["inference_timing"] = {k: asdict(v) for k, v in timings.items()}
+            evaluation["inference_seconds_per_config"]["cpu"] = timings["cpu"].seconds_per_config
+            evaluation["pybullet_seconds_per_config"] = pybullet
 
 
 def report(name: str, args: argparse.Namespace, text: str, results: Any) -> None:
