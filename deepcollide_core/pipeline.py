@@ -21,6 +21,7 @@ import torch
 from pydantic import Field
 
 import deepcollide_core
+from deepcollide_core.budget import StageProgress, train_with_budget
 from deepcollide_core.calibration import DEFAULT_THRESHOLD, calibrate
 from deepcollide_core.dataset import Dataset
 from deepcollide_core.evaluation import confusion, predict_proba, time_inference
@@ -211,27 +212,45 @@ def run_training(
     if registry.has_model(model_id):
         _report(progress, "done", 1.0)
         return model_id
-    if labelled is None:
-        labelled, pybullet_seconds = label_request(request, scene, progress)
-    else:
-        pybullet_seconds = _time_pybullet(request, scene, labelled.get("test"))
-    train, validation = labelled["train"].split(request.dataset.validation_fraction)
     kinematics = SceneKinematics.from_scene(scene)
-    _report(progress, "training", 0.0)
-    fit = fit_model(
-        request.model,
-        kinematics,
-        train.q,
-        train.y,
-        validation.q,
-        validation.y,
-        terms_train=train.terms,
-        terms_val=validation.terms,
-        term_names=train.term_names,
-        progress=lambda fraction: _report(progress, "training", fraction),
-    )
+    budget_record: dict[str, Any] = {}
+    if request.dataset.budget is not None:
+        budgeted = train_with_budget(
+            request, scene, kinematics, _budget_progress(progress), labelled=labelled
+        )
+        train, validation, test, fit = (
+            budgeted.train,
+            budgeted.validation,
+            budgeted.test,
+            budgeted.fit,
+        )
+        pybullet_seconds = _time_pybullet(request, scene, test)
+        budget_record = {
+            "budget_rounds": budgeted.rounds,
+            "budget_stop": budgeted.stop_reason,
+            "budget_chosen_round": budgeted.chosen_round,
+        }
+    else:
+        if labelled is None:
+            labelled, pybullet_seconds = label_request(request, scene, progress)
+        else:
+            pybullet_seconds = _time_pybullet(request, scene, labelled.get("test"))
+        train, validation = labelled["train"].split(request.dataset.validation_fraction)
+        _report(progress, "training", 0.0)
+        fit = fit_model(
+            request.model,
+            kinematics,
+            train.q,
+            train.y,
+            validation.q,
+            validation.y,
+            terms_train=train.terms,
+            terms_val=validation.terms,
+            term_names=train.term_names,
+            progress=lambda fraction: _report(progress, "training", fraction),
+        )
+        test = labelled.get("test")
     _report(progress, "evaluating", 0.0)
-    test = labelled.get("test")
     evaluation = evaluate(fit.model, test, validation, pybullet_seconds, fit.train_seconds)
     evaluation["train_size"] = len(train)
     _report(progress, "publishing", 0.97)
@@ -251,13 +270,22 @@ def run_training(
         "term_names": train.term_names,
         "model_config": model_config,
         "sizes": {"train": len(train), "validation": len(validation), "test": len(test or [])},
-        "training": {"epochs_run": fit.epochs_run, "history": fit.history},
+        "training": {"epochs_run": fit.epochs_run, "history": fit.history, **budget_record},
         "evaluation": evaluation,
         "versions": _versions(),
     }
     registry.publish_model(model_id, tensors, manifest)
     _report(progress, "done", 1.0)
     return model_id
+
+
+def _budget_progress(progress: ProgressCallback | None) -> StageProgress | None:
+    """A budgeted run alternates labeling and training: its share of the job (labeling and
+    training spans together) is reported under the stage it is in."""
+    if progress is None:
+        return None
+    end = STAGE_SPANS["training"][1]
+    return lambda stage, fraction: progress(stage, end * fraction)
 
 
 def _time_pybullet(request: TrainingRequest, scene: Scene, test: Dataset | None) -> float:

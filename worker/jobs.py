@@ -79,7 +79,9 @@ def train(request_json: str, chunk_size: int | None = None) -> str:
     size = chunk_size or settings.chunk_size
     plan = pipeline.plan_chunks(request, size)  # chunks are whole blocks: maybe just one
     rows = request.dataset.train + request.dataset.test
-    if rows > size and len(plan) > 1 and not registry.has_model(request.model_id):
+    budgeted = request.dataset.budget is not None  # its rounds label in parallel themselves
+    fan_out = rows > size and len(plan) > 1 and not budgeted
+    if fan_out and not registry.has_model(request.model_id):
         _fan_out(job, request, request_json, plan)
         return request.model_id
     return pipeline.run_training(
