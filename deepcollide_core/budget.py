@@ -35,7 +35,7 @@ import numpy as np
 
 from deepcollide_core.dataset import Dataset
 from deepcollide_core.errors import InvalidInput
-from deepcollide_core.sampling import BLOCK_SIZE, Split, label_rows, uniform
+from deepcollide_core.sampling import BLOCK_SIZE, Split, label_dataset, label_rows, uniform
 from deepcollide_core.scene import Scene
 from deepcollide_core.simulation import CollisionWorld, LabelOptions
 from deepcollide_core.spec import BudgetSpec, DatasetSpec, TrainingRequest
@@ -91,11 +91,6 @@ def _label_range(world: CollisionWorld, rows: RowRange) -> Dataset:
     )
 
 
-def _label_configurations(world: CollisionWorld, q: np.ndarray) -> Dataset:
-    labels = world.label(q)
-    return Dataset(q, labels.collision, labels.terms, labels.term_names, labels.penetration)
-
-
 _WORKER_WORLD: CollisionWorld | None = None
 """The PyBullet world of a pool process, built once by `_open_worker_world`; the process
 exiting disconnects it."""
@@ -116,8 +111,8 @@ def _worker_label_range(rows: RowRange) -> Dataset:
     return _label_range(_worker_world(), rows)
 
 
-def _worker_label_configurations(q: np.ndarray) -> Dataset:
-    return _label_configurations(_worker_world(), q)
+def _worker_label_dataset(q: np.ndarray) -> Dataset:
+    return label_dataset(_worker_world(), q)
 
 
 class Labeler:
@@ -189,8 +184,8 @@ class Labeler:
         """Labels of the given configurations (n, dof), in order."""
         if self._in_pool(len(q)):
             pieces = np.array_split(q, math.ceil(len(q) / BLOCK_SIZE))
-            return Dataset.concatenate(list(self._pool_map(_worker_label_configurations, pieces)))
-        return _label_configurations(self.world, q)
+            return Dataset.concatenate(list(self._pool_map(_worker_label_dataset, pieces)))
+        return label_dataset(self.world, q)
 
 
 def _probabilities(model: CollisionModel, q: np.ndarray) -> np.ndarray:

@@ -39,7 +39,8 @@ def uniform(rng: np.random.Generator, lower: np.ndarray, upper: np.ndarray, n: i
     return rng.uniform(lower, upper, size=(n, len(lower)))
 
 
-def _label(world: CollisionWorld, q: np.ndarray) -> Dataset:
+def label_dataset(world: CollisionWorld, q: np.ndarray) -> Dataset:
+    """`q` with its PyBullet labels, as a Dataset."""
     labels = world.label(q)
     return Dataset(q, labels.collision, labels.terms, labels.term_names, labels.penetration)
 
@@ -99,7 +100,7 @@ def label_rows(
         size = min(BLOCK_SIZE, stop - first)  # a block's rows are a prefix-stable sequence
         rng = block_rng(seed, split, block)
         if block_method(sampling, block) == "uniform":
-            part = _label(world, uniform(rng, lower, upper, size))
+            part = label_dataset(world, uniform(rng, lower, upper, size))
         else:
             part = rejection(world, rng, lower, upper, size, max_penetration)
         parts.append(part.rows(slice(max(start - first, 0), size)))
