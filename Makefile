@@ -55,8 +55,9 @@ test-fast: ## The suite without tests marked slow
 demo: install ## API + worker, train a small scene through HTTP, print predictions and metrics
 	$(PYTHON) benchmarks/demo.py
 
-bench: ## The headline (paper) benchmark, then the serving benchmark
+bench: ## Paper setting (headline), beyond the paper, then HTTP serving (~1.5 h on 2 cores)
 	$(PYTHON) benchmarks/headline.py
+	$(PYTHON) benchmarks/beyond.py
 	$(PYTHON) benchmarks/serving.py
 
 figures: ## Regenerate docs/figures/scene.png (the paper's seed-0 21-DoF scene, TinyRenderer)

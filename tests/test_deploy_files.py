@@ -255,7 +255,7 @@ def test_make_help_lists_every_target() -> None:
         ("test-fast", ['-m pytest -q -m "not slow"']),
         ("lint", ["ruff check .", "ruff format --check .", "mypy"]),
         ("demo", ["benchmarks/demo.py"]),
-        ("bench", ["benchmarks/headline.py", "benchmarks/serving.py"]),
+        ("bench", ["benchmarks/headline.py", "benchmarks/beyond.py", "benchmarks/serving.py"]),
         ("serve", [".venv/bin/python -m service"]),
         ("worker", [".venv/bin/python -m worker"]),
         ("docker-build", ["docker build -f docker/Dockerfile "]),
@@ -285,7 +285,12 @@ def test_make_install_pins_torch_before_the_package(tmp_path: Path) -> None:
 def test_scripts_the_makefile_runs_exist() -> None:
     commands = make("-n", "demo", "bench")
     scripts = set(re.findall(r"benchmarks/\S+\.py", commands))
-    assert scripts == {"benchmarks/demo.py", "benchmarks/headline.py", "benchmarks/serving.py"}
+    assert scripts == {
+        "benchmarks/demo.py",
+        "benchmarks/headline.py",
+        "benchmarks/beyond.py",
+        "benchmarks/serving.py",
+    }
     for script in scripts:
         assert (ROOT / script).is_file(), f"make runs {script}, which does not exist"
 
