@@ -125,7 +125,10 @@ OBSTACLE_Z_RANGE = (0.1, 1.75)
 OBSTACLE_BASE_DISTANCE = (0.5, 1.25)
 OBSTACLE_SPACING = (0.1, 10.0)
 OBSTACLE_SCALE = 0.1
-MAX_PLACEMENT_DRAWS = 1_000_000
+MAX_PLACEMENT_DRAWS = 10_000
+"""Candidate positions tried per placement before a spec is declared infeasible: the paper's
+feasible specs need fewer than 3 000, and an impossible one (6 far arms) must fail in well
+under a second, not pin a request thread for 40 s."""
 
 
 class GenerateSpec(StrictModel):

@@ -55,6 +55,7 @@ def _decode_npy(
         options = PredictOptions.model_validate(dict(query))
     except ValidationError as exc:
         raise _located(exc, "query") from None
+    _check_npy_size(body)
     try:
         array = np.load(io.BytesIO(body), allow_pickle=False)
     except (ValueError, OSError, EOFError) as exc:
@@ -70,6 +71,31 @@ def _decode_npy(
             ["body"], f"at most {cap} configurations per request, got {len(array)}", "too_long"
         )
     return options, array
+
+
+def _check_npy_size(body: bytes) -> None:
+    """Refuse a .npy whose header announces more data than the body holds *before* numpy
+    allocates it: a 60-byte header can claim terabytes (a MemoryError, i.e. a 500)."""
+    stream = io.BytesIO(body)
+    try:
+        version = np.lib.format.read_magic(stream)
+        read_header = (
+            np.lib.format.read_array_header_1_0
+            if version == (1, 0)
+            else np.lib.format.read_array_header_2_0
+        )
+        shape, _, dtype = read_header(stream)
+    except (ValueError, OSError, EOFError, SyntaxError) as exc:
+        raise input_error(["body"], f"body is not a .npy array: {exc}") from None
+    if dtype.hasobject:
+        raise input_error(["body"], "body is a pickled object array; pickles are never loaded")
+    announced = int(np.prod(shape, dtype=np.float64)) * dtype.itemsize
+    if announced != len(body) - stream.tell():
+        raise input_error(
+            ["body"],
+            f"body is not a .npy array: its header announces shape {shape} ({announced} bytes) "
+            f"but {len(body) - stream.tell()} bytes of data follow",
+        )
 
 
 def _located(exc: ValidationError, where: str) -> Exception:
