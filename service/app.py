@@ -8,6 +8,8 @@ cache, and closes them in reverse order (queued predictions are finished first).
 
 from __future__ import annotations
 
+import logging
+import threading
 from collections.abc import AsyncIterator
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import asynccontextmanager
@@ -16,6 +18,8 @@ import anyio.to_thread
 from fastapi import FastAPI
 
 from deepcollide_core import __version__
+from deepcollide_core.errors import DeepCollideError
+from deepcollide_core.predictor import resolve_device
 from deepcollide_core.registry import Registry
 from service.deps import ServiceState, key_digest
 from service.errors import error_responses, install_error_handlers
@@ -26,6 +30,8 @@ from service.model_cache import ModelCache
 from service.routes import jobs, models, ops, predict, scenes, sweeps
 from service.settings import ServiceSettings
 
+logger = logging.getLogger(__name__)
+
 
 def _job_backend(settings: ServiceSettings) -> JobBackend:
     if settings.redis_url:
@@ -33,6 +39,23 @@ def _job_backend(settings: ServiceSettings) -> JobBackend:
             settings.redis_url, queue_name=settings.queue, registry_root=settings.registry
         )
     return InProcessJobBackend(settings.registry, max_workers=1)
+
+
+def _warm_up(state: ServiceState) -> None:
+    """Load the newest models onto the default device (Predictor.load runs every bucket size
+    once); a model that fails to load is skipped here and reported when it is asked for."""
+    try:
+        device = resolve_device(state.settings.device)
+        newest = state.registry.list_models()[-state.settings.warm_models :]
+        for manifest in newest if state.settings.warm_models else []:
+            try:
+                state.cache.get(manifest["model_id"], device)
+            except DeepCollideError as exc:
+                logger.warning("warm-up skipped model %s: %s", manifest["model_id"], exc)
+    except (DeepCollideError, OSError) as exc:
+        logger.warning("warm-up stopped: %s", exc)
+    finally:
+        state.warm.set()
 
 
 def create_app(settings: ServiceSettings | None = None) -> FastAPI:
@@ -56,6 +79,7 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
             api_key_digest=key_digest(key.get_secret_value()) if key is not None else None,
         )
         app.state.service = state
+        threading.Thread(target=_warm_up, args=(state,), name="warm-up", daemon=True).start()
         try:
             yield
         finally:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import hashlib
 import hmac
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Annotated
@@ -41,6 +42,8 @@ class ServiceState:
     metrics: ServiceMetrics
     executor: ThreadPoolExecutor
     batchers: BatcherPool = field(default_factory=BatcherPool)
+    warm: threading.Event = field(default_factory=threading.Event)
+    """Set once the start-up warm-up has finished (or had nothing to do)."""
     api_key_digest: bytes | None = None
 
 

@@ -67,6 +67,10 @@ class ServiceSettings(BaseSettings):
     """Threads running forward passes (torch parallelises inside each); two let a CPU and a
     CUDA batch run at once."""
     model_cache_size: int = Field(default=8, ge=1)
+    warm_models: int = Field(default=2, ge=0)
+    """Newest published models loaded and run once per bucket size (1, 64, 1 024, 16 384) in
+    the background at start-up, on the default device: `/readyz` answers 503 "warming" until
+    they are, so a load balancer sends no traffic to a cold replica; `/healthz` never waits."""
     """Loaded (model, device) predictors kept in memory, least recently used evicted."""
     max_queued_jobs: int = Field(default=16, ge=1)
     """Training jobs waiting to run; `POST /scenes` answers 429 beyond it."""

@@ -51,7 +51,12 @@ def train_tiny_model(root: Path) -> str:
 
 def settings_for(root: Path, **overrides: Any) -> ServiceSettings:
     """Settings for a test app: explicit registry, no Redis unless asked, no environment."""
-    values: dict[str, Any] = {"registry": root, "redis_url": None, "api_key": None}
+    values: dict[str, Any] = {
+        "registry": root,
+        "redis_url": None,
+        "api_key": None,
+        "warm_models": 0,  # readiness right away; tests of the warm-up ask for it
+    }
     return ServiceSettings(**(values | overrides))
 
 

@@ -113,7 +113,7 @@ def test_healthz_readyz_and_metrics(client: TestClient) -> None:
     assert client.get("/healthz").json() == {"status": "ok"}
     ready = client.get("/readyz")
     assert ready.status_code == 200
-    assert ready.json()["checks"] == {"registry": True, "queue": True}
+    assert ready.json()["checks"] == {"registry": True, "queue": True, "warm": True}
     metrics = client.get("/metrics")
     assert metrics.headers["content-type"].startswith("text/plain")
     readyz = {"method": "GET", "route": "/readyz", "status": "200"}
@@ -665,3 +665,15 @@ def _sample(exposition: str, name: str, labels: dict[str, str]) -> float:
             if sample.name == name and sample.labels == labels:
                 return float(sample.value)
     raise AssertionError(f"{name}{labels} missing from /metrics")
+
+
+def test_readiness_waits_for_the_warm_up(trained: tuple[Path, str]) -> None:
+    """With `warm_models`, the newest model is loaded (every bucket size run once) in the
+    background; /readyz says "warm" is failing until then, /healthz answers throughout."""
+    with serve(settings_for(trained[0], warm_models=1)) as client:
+        state = client.app.state.service  # type: ignore[attr-defined]
+        assert client.get("/healthz").status_code == 200
+        assert state.warm.wait(60)
+        ready = client.get("/readyz")
+        assert ready.status_code == 200 and ready.json()["checks"]["warm"] is True
+        assert len(state.cache) == 1

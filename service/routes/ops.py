@@ -38,12 +38,14 @@ def _registry_readable(models_dir: str) -> bool:
 
 @router.get("/readyz", response_model=Readiness, responses={503: {"model": Readiness}})
 async def readyz(state: StateDep) -> Response:
-    """Ready when the registry is readable and, if configured, Redis answers (503 otherwise)."""
+    """Ready when the registry is readable, Redis answers (if configured) and the start-up
+    warm-up of the newest models is done; 503 naming what fails otherwise."""
     checks = {
         "registry": await anyio.to_thread.run_sync(
             _registry_readable, str(state.registry.models_dir)
         ),
         "queue": await anyio.to_thread.run_sync(state.jobs.ping),
+        "warm": state.warm.is_set(),
     }
     failing = [name for name, ok in checks.items() if not ok]
     if failing:
