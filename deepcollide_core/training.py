@@ -8,10 +8,10 @@ mini-batch* loss (a variable slip, §G.5); we compare the full validation loss.
 
 `recipe="default"` is our clean recipe (§G.5–9): BCE-with-logits with pos_weight = β, AdamW
 (weight decay 1e-4), one-cycle schedule stepped per batch, a fresh permutation every epoch,
-raw features in metres unless `standardize` is set (standardised inputs scale the Fourier
-frequencies up by 1/std and overfit: seed-0 validation accuracy fell from 0.84 to 0.83 with
-|L| = 4 and test accuracy from 83 % to 77 % with |L| = 12), no output BatchNorm, 30 epochs, checkpoint on the full validation loss
-and early stopping when it has not improved for `EARLY_STOPPING_PATIENCE` epochs.
+raw features in metres unless `standardize` is set (standardised inputs multiply the Fourier
+frequencies by 1/std; on seed 0's validation split they overfit sooner and scored lower), no
+output BatchNorm, 30 epochs, checkpoint on the full validation loss and early stopping when it
+has not improved for `EARLY_STOPPING_PATIENCE` epochs.
 
 Both are seeded from `params.seed` (torch's global RNG is forked, so callers' streams are left
 alone) and run on the given device with torch's current thread count. The features do not

@@ -303,6 +303,11 @@ class RQJobBackend:
         )
 
     def _describe(self, job_id: str, job: Job, status: Status) -> JobInfo:
+        """`status` as RQ reports it, except that a job whose model is published is finished:
+        RQ's status is advisory (a job killed after its publish, or one marked abandoned
+        after finishing, rq#2424, reads failed), the registry is the source of truth."""
+        if status == "failed" and self._published(job.meta.get("model_id")):
+            status = "finished"
         stage: str | None = "done"
         progress = 1.0
         if status != "finished":
@@ -314,6 +319,13 @@ class RQJobBackend:
             progress=progress,
             model_id=job.meta.get("model_id"),
             error=_error_of(job) if status == "failed" else None,
+        )
+
+    def _published(self, model_id: object) -> bool:
+        return (
+            self._registry is not None
+            and isinstance(model_id, str)
+            and self._registry.has_model(model_id)
         )
 
     def _forgotten(self, job_id: str, missing_id: str, model_id: str | None = None) -> JobInfo:

@@ -10,6 +10,7 @@ from fastapi import APIRouter, Path
 
 from deepcollide_core.registry import MODEL_ID
 from service.deps import ApiKeyDep, StateDep
+from service.errors import error_responses
 from service.schemas import ModelDeleted, ModelMetrics
 
 router = APIRouter(tags=["models"])
@@ -23,13 +24,18 @@ async def list_models(state: StateDep) -> list[dict[str, Any]]:
     return await anyio.to_thread.run_sync(state.registry.list_models)
 
 
-@router.get("/models/{model_id}")
+@router.get("/models/{model_id}", responses=error_responses(404, 409, 422))
 async def read_model(model_id: ModelId, state: StateDep) -> dict[str, Any]:
     """The manifest: scene id, training request, sizes, versions, sha256, evaluation."""
     return await anyio.to_thread.run_sync(state.registry.get_manifest, model_id)
 
 
-@router.delete("/models/{model_id}", response_model=ModelDeleted, dependencies=[ApiKeyDep])
+@router.delete(
+    "/models/{model_id}",
+    response_model=ModelDeleted,
+    dependencies=[ApiKeyDep],
+    responses=error_responses(401, 404, 422),
+)
 async def delete_model(model_id: ModelId, state: StateDep) -> ModelDeleted:
     """Remove the model from the registry, finish its queued predictions, unload it."""
     await anyio.to_thread.run_sync(state.registry.delete_model, model_id)
@@ -42,7 +48,11 @@ async def delete_model(model_id: ModelId, state: StateDep) -> ModelDeleted:
     return ModelDeleted(model_id=model_id)
 
 
-@router.get("/models/{model_id}/metrics", response_model=ModelMetrics)
+@router.get(
+    "/models/{model_id}/metrics",
+    response_model=ModelMetrics,
+    responses=error_responses(404, 409, 422),
+)
 async def read_model_metrics(model_id: ModelId, state: StateDep) -> ModelMetrics:
     """Evaluation measured at training time plus this process's live serving statistics."""
     manifest = await anyio.to_thread.run_sync(state.registry.get_manifest, model_id)

@@ -2,17 +2,19 @@
 
 from __future__ import annotations
 
+import asyncio
 from typing import Annotated
 
 import anyio.to_thread
-from fastapi import APIRouter, Path, Query, Response
+from fastapi import APIRouter, Depends, HTTPException, Path, Query, Request, Response
+from starlette.applications import Starlette
 
 from deepcollide_core.kinematics import SceneKinematics
 from deepcollide_core.registry import SCENE_ID
 from deepcollide_core.render import render_scene_png
 from deepcollide_core.spec import TrainingRequest, resolve_scene
 from service.deps import ApiKeyDep, StateDep
-from service.errors import TooManyJobs, input_error
+from service.errors import TooManyJobs, error_responses, input_error
 from service.schemas import JointLimits, SceneCreated, SceneOut
 
 router = APIRouter(tags=["scenes"])
@@ -20,8 +22,24 @@ router = APIRouter(tags=["scenes"])
 SceneId = Annotated[str, Path(pattern=SCENE_ID.pattern)]
 
 
-@router.post("/scenes", status_code=202, response_model=SceneCreated, dependencies=[ApiKeyDep])
-async def create_scene(request: TrainingRequest, state: StateDep) -> SceneCreated:
+def _require_json(request: Request) -> None:
+    """415 for a body that is not declared JSON: FastAPI would validate the raw bytes and
+    answer a 422 "Input should be a valid dictionary", which hides the actual mistake."""
+    media_type = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    if media_type != "application/json" and not media_type.endswith("+json"):
+        raise HTTPException(415, f"Content-Type must be application/json, got {media_type!r}")
+
+
+@router.post(
+    "/scenes",
+    status_code=202,
+    response_model=SceneCreated,
+    dependencies=[ApiKeyDep, Depends(_require_json)],
+    responses=error_responses(401, 415, 422, 429, 503),
+)
+async def create_scene(
+    request: TrainingRequest, state: StateDep, http_request: Request
+) -> SceneCreated:
     """Store the scene and queue its training; the model id is reserved at once.
 
     A request whose model is already published is still accepted (202): its job finishes at
@@ -40,15 +58,26 @@ async def create_scene(request: TrainingRequest, state: StateDep) -> SceneCreate
     scene_id = await anyio.to_thread.run_sync(state.registry.put_scene, scene)
     model_id = request.model_id
     published = await anyio.to_thread.run_sync(state.registry.has_model, model_id)
-    if not published:
-        queued = await anyio.to_thread.run_sync(state.jobs.queued_count)
-        if queued >= settings.max_queued_jobs:
-            raise TooManyJobs(f"{queued} training jobs are already queued; retry later")
-    job_id = await anyio.to_thread.run_sync(state.jobs.submit, request)
+    async with _admission(http_request.app):
+        if not published:
+            queued = await anyio.to_thread.run_sync(state.jobs.queued_count)
+            if queued >= settings.max_queued_jobs:
+                raise TooManyJobs(f"{queued} training jobs are already queued; retry later")
+        job_id = await anyio.to_thread.run_sync(state.jobs.submit, request)
     return SceneCreated(scene_id=scene_id, job_id=job_id, model_id=model_id)
 
 
-@router.get("/scenes/{scene_id}", response_model=SceneOut)
+def _admission(app: Starlette) -> asyncio.Lock:
+    """The app's lock around "count the queue, then enqueue": without it N concurrent
+    submissions all see room and the cap lets N through (measured: 14 of 16 accepted with a
+    cap of 2). Exact within one API process; each replica admits up to the cap."""
+    lock: asyncio.Lock | None = getattr(app.state, "training_admission", None)
+    if lock is None:  # created on the event loop, which runs one coroutine at a time
+        lock = app.state.training_admission = asyncio.Lock()
+    return lock
+
+
+@router.get("/scenes/{scene_id}", response_model=SceneOut, responses=error_responses(404, 409, 422))
 async def read_scene(scene_id: SceneId, state: StateDep) -> SceneOut:
     """The explicit scene with its dof and joint limits (radians, robot-major)."""
     scene = await anyio.to_thread.run_sync(state.registry.get_scene, scene_id)
@@ -64,7 +93,7 @@ async def read_scene(scene_id: SceneId, state: StateDep) -> SceneOut:
 @router.get(
     "/scenes/{scene_id}/image",
     response_class=Response,
-    responses={200: {"content": {"image/png": {}}}},
+    responses={200: {"content": {"image/png": {}}}, **error_responses(404, 409, 422)},
 )
 async def read_scene_image(
     scene_id: SceneId,
