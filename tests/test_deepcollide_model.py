@@ -134,9 +134,7 @@ def trained(kinematics: SceneKinematics) -> CollisionModel:
     """A model after one real epoch, so BN statistics and standardisation are non-trivial."""
     q = _uniform_q(kinematics, 300, seed=1)
     y = (kinematics(torch.from_numpy(q))[:, -1].numpy() > 0.8).astype(np.uint8)  # link 7 COM z
-    params = DeepCollideParams(
-        frequencies=2, hidden=32, epochs=1, batch_size=64, standardize=True
-    )
+    params = DeepCollideParams(frequencies=2, hidden=32, epochs=1, batch_size=64, standardize=True)
     return fit_model(
         DeepCollideSpec(params=params), kinematics, q[:250], y[:250], q[250:], y[250:]
     ).model
