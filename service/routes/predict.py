@@ -23,7 +23,7 @@ from deepcollide_core.errors import InvalidInput
 from deepcollide_core.predictor import resolve_device
 from service.batcher import MicroBatcher
 from service.deps import ServiceState, StateDep
-from service.errors import input_error
+from service.errors import error_responses, input_error
 from service.model_cache import ModelCache
 from service.schemas import (
     MAX_CONFIGURATIONS_CONTEXT,
@@ -141,7 +141,12 @@ _OPENAPI = {
 }
 
 
-@router.post("/predict", response_model=PredictResponse, openapi_extra=_OPENAPI)
+@router.post(
+    "/predict",
+    response_model=PredictResponse,
+    openapi_extra=_OPENAPI,
+    responses=error_responses(404, 409, 415, 422, 503),
+)
 async def predict(request: Request, state: StateDep) -> PredictResponse:
     """Collision flags for a batch of configurations (radians, robot-major)."""
     started = time.perf_counter()

@@ -17,7 +17,7 @@ from deepcollide_core.errors import NotFound
 from deepcollide_core.registry import SWEEP_ID
 from deepcollide_core.sweep import SweepRequest, best_by_validation, collect, expand
 from service.deps import ApiKeyDep, ServiceState, StateDep
-from service.errors import TooManyJobs, input_error
+from service.errors import TooManyJobs, error_responses, input_error
 from service.jobs import JobInfo, Status
 
 router = APIRouter(tags=["sweeps"])
@@ -48,7 +48,13 @@ class SweepOut(BaseModel):
     error: str | None = None
 
 
-@router.post("/sweeps", status_code=202, response_model=SweepCreated, dependencies=[ApiKeyDep])
+@router.post(
+    "/sweeps",
+    status_code=202,
+    response_model=SweepCreated,
+    dependencies=[ApiKeyDep],
+    responses=error_responses(401, 422, 429, 503),
+)
 async def create_sweep(sweep: SweepRequest, state: StateDep) -> SweepCreated:
     """Queue every cell (a cell already published finishes at once) and the collect job."""
     samples = max(sweep.dataset.train) + sweep.dataset.test
@@ -118,7 +124,7 @@ def _read(state: ServiceState, sweep_id: str) -> SweepOut:
     )
 
 
-@router.get("/sweeps/{sweep_id}", response_model=SweepOut)
+@router.get("/sweeps/{sweep_id}", response_model=SweepOut, responses=error_responses(404, 422))
 async def read_sweep(sweep_id: SweepId, state: StateDep) -> SweepOut:
     """Progress, the table of finished cells and the validation-selected best per group."""
     return await anyio.to_thread.run_sync(_read, state, sweep_id)

@@ -45,7 +45,7 @@ that takes longer counts as a hang."""
 
 CHECKS = [
     not_a_server_error,
-    STATUS_CHECK := status_code_conformance,
+    status_code_conformance,
     content_type_conformance,
     response_headers_conformance,
     response_schema_conformance,
@@ -53,10 +53,6 @@ CHECKS = [
 ]
 """Everything but `positive_data_acceptance`: a schema cannot say that a quaternion has unit
 length or that a URDF exists, so schema-valid requests can rightly be refused with a 422."""
-ERRORS_NOT_DECLARED_YET = frozenset({"POST /predict", "POST /sweeps", "GET /sweeps/{sweep_id}"})
-"""Routes whose modules do not yet list their error answers in `responses=` (they are owned
-outside this issue; the change is `responses=error_responses(...)`, see docs/RELIABILITY.md):
-every check but `status_code_conformance` runs on them. Remove a route once it declares."""
 
 
 @pytest.fixture(scope="module")
@@ -91,10 +87,9 @@ def api_schema(server: ServiceProcess) -> OpenApiSchema:
     return schema
 
 
-def fuzz(operation: APIOperation, label: str, mode: GenerationMode, model_id: str) -> int:
+def fuzz(operation: APIOperation, mode: GenerationMode, model_id: str) -> int:
     """Run `EXAMPLES` generated requests against one operation; returns how many were sent."""
     sent = 0
-    checks = [c for c in CHECKS if label not in ERRORS_NOT_DECLARED_YET or c is not STATUS_CHECK]
 
     @settings(
         max_examples=EXAMPLES,
@@ -108,7 +103,7 @@ def fuzz(operation: APIOperation, label: str, mode: GenerationMode, model_id: st
         sent += 1
         if case.path == "/predict" and isinstance(case.body, dict) and sent % 2:
             case.body["model_id"] = model_id
-        case.call_and_validate(checks=checks)
+        case.call_and_validate(checks=CHECKS)
 
     call()
     return sent
@@ -127,7 +122,7 @@ def test_no_server_error_and_every_answer_matches_the_schema(
         operation = result.ok()
         label = f"{operation.method.upper()} {operation.path}"
         try:
-            sent[label] = fuzz(operation, label, mode, model[1])
+            sent[label] = fuzz(operation, mode, model[1])
         except Unsatisfiable:
             assert mode is GenerationMode.NEGATIVE  # nothing in this operation can be negated
         except (Exception, FailureGroup) as exc:  # every operation's failures, not the first
