@@ -6,6 +6,7 @@ worker started with the repository root as its working directory can import `tes
 
 from __future__ import annotations
 
+import contextlib
 import os
 import subprocess
 import sys
@@ -25,19 +26,27 @@ REPO_ROOT = Path(__file__).resolve().parent.parent
 WORKER_TIMEOUT_S = 240
 
 
-def flushed_redis() -> Iterator[Redis]:
-    """A client on database 7, flushed before and after; skips when no Redis runs here."""
-    client = Redis.from_url(REDIS_URL, socket_connect_timeout=1.0)
+@contextlib.contextmanager
+def flushed_database(url: str) -> Iterator[Redis]:
+    """A client on `url`'s database, flushed before and after (each test file owns its own
+    database number); skips when no Redis runs here."""
+    client = Redis.from_url(url, socket_connect_timeout=1.0)
     try:
         client.ping()
     except RedisConnectionError:
-        pytest.skip(f"no Redis server at {REDIS_URL}")
+        pytest.skip(f"no Redis server at {url}")
     client.flushdb()
     try:
         yield client
     finally:
         client.flushdb()
         client.close()
+
+
+def flushed_redis() -> Iterator[Redis]:
+    """Database 7 for the worker and job-backend tests, as a fixture body."""
+    with flushed_database(REDIS_URL) as client:
+        yield client
 
 
 def unique_queue() -> str:

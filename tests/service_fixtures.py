@@ -8,14 +8,13 @@ from __future__ import annotations
 
 import os
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import AbstractContextManager, contextmanager
 from pathlib import Path
 from typing import Any
 
 import pytest
 from fastapi.testclient import TestClient
 from redis import Redis
-from redis.exceptions import ConnectionError as RedisConnectionError
 
 from deepcollide_core.pipeline import run_training
 from deepcollide_core.registry import Registry
@@ -23,6 +22,7 @@ from deepcollide_core.spec import TrainingRequest
 from service.app import create_app
 from service.settings import ServiceSettings
 from tests.helpers import one_arm_scene
+from tests.redis_fixtures import flushed_database
 
 SERVICE_REDIS_URL = "redis://127.0.0.1:6379/12"
 DEAD_REDIS_URL = "redis://127.0.0.1:1/0"
@@ -73,17 +73,6 @@ def clear_deepcollide_environment(monkeypatch: pytest.MonkeyPatch) -> None:
             monkeypatch.delenv(name)
 
 
-@contextmanager
-def flushed_service_redis() -> Iterator[Redis]:
+def flushed_service_redis() -> AbstractContextManager[Redis]:
     """Database 12, flushed before and after; skips when no Redis runs here."""
-    client = Redis.from_url(SERVICE_REDIS_URL, socket_connect_timeout=1.0)
-    try:
-        client.ping()
-    except RedisConnectionError:
-        pytest.skip(f"no Redis server at {SERVICE_REDIS_URL}")
-    client.flushdb()
-    try:
-        yield client
-    finally:
-        client.flushdb()
-        client.close()
+    return flushed_database(SERVICE_REDIS_URL)

@@ -7,23 +7,20 @@ serving metrics (JSON and Prometheus) must show the traffic.
 
 from __future__ import annotations
 
-import contextlib
-from collections.abc import Iterator
 from pathlib import Path
 
 import httpx
 import numpy as np
 import pytest
-from redis import Redis
-from redis.exceptions import ConnectionError as RedisConnectionError
 
 from deepcollide_core.sampling import uniform
 from deepcollide_core.scene import Scene
 from deepcollide_core.simulation import CollisionWorld
 from service.client import DeepCollideClient
 from tests.fault.processes import SHARED_REDIS, service, worker
+from tests.redis_fixtures import flushed_database
 
-E2E_DB = 10
+REDIS_URL = f"{SHARED_REDIS}/10"
 QUEUE = "e2e"
 REQUEST = {
     "scene": {
@@ -38,29 +35,14 @@ REQUEST = {
 }
 
 
-@contextlib.contextmanager
-def flushed_e2e_db() -> Iterator[str]:
-    client = Redis.from_url(f"{SHARED_REDIS}/{E2E_DB}", socket_connect_timeout=1.0)
-    try:
-        client.ping()
-    except RedisConnectionError:
-        pytest.fail(f"the end-to-end test needs Redis at {SHARED_REDIS}")
-    client.flushdb()
-    try:
-        yield f"{SHARED_REDIS}/{E2E_DB}"
-    finally:
-        client.flushdb()
-        client.close()
-
-
 @pytest.mark.timeout(600)
 def test_train_through_rq_and_predict_over_http(tmp_path: Path) -> None:
     registry = tmp_path / "registry"
     env = {"DEEPCOLLIDE_QUEUE": QUEUE}
     with (
-        flushed_e2e_db() as redis_url,
-        worker(redis_url, QUEUE, registry, tmp_path / "logs"),
-        service(registry, tmp_path / "logs", env | {"DEEPCOLLIDE_REDIS_URL": redis_url}) as api,
+        flushed_database(REDIS_URL),
+        worker(REDIS_URL, QUEUE, registry, tmp_path / "logs"),
+        service(registry, tmp_path / "logs", env | {"DEEPCOLLIDE_REDIS_URL": REDIS_URL}) as api,
         DeepCollideClient(api.url, timeout=60) as client,
     ):
         created = client.create_scene(REQUEST)

@@ -16,7 +16,6 @@ import pytest
 from fastapi.testclient import TestClient
 from pydantic import ValidationError
 from redis import Redis
-from redis.exceptions import ConnectionError as RedisConnectionError
 
 from deepcollide_core.errors import NotFound
 from deepcollide_core.registry import Registry
@@ -27,7 +26,7 @@ from deepcollide_core.sweep import (
     collect,
     expand,
 )
-from tests.redis_fixtures import REPO_ROOT, WORKER_TIMEOUT_S, unique_queue
+from tests.redis_fixtures import REPO_ROOT, WORKER_TIMEOUT_S, flushed_database, unique_queue
 from tests.service_fixtures import serve, settings_for
 
 pytestmark = pytest.mark.timeout(300)
@@ -258,17 +257,8 @@ def test_in_process_sweep_through_the_api_and_rerun_reuses_cells(tmp_path: Path)
 
 @pytest.fixture
 def sweep_redis() -> Iterator[Redis]:
-    client = Redis.from_url(SWEEP_REDIS_URL, socket_connect_timeout=1.0)
-    try:
-        client.ping()
-    except RedisConnectionError:
-        pytest.skip(f"no Redis server at {SWEEP_REDIS_URL}")
-    client.flushdb()
-    try:
+    with flushed_database(SWEEP_REDIS_URL) as client:
         yield client
-    finally:
-        client.flushdb()
-        client.close()
 
 
 def test_rq_sweep_runs_on_a_burst_worker(sweep_redis: Redis, tmp_path: Path) -> None:

@@ -29,6 +29,7 @@ import pytest
 from redis import Redis
 from redis.exceptions import ConnectionError as RedisConnectionError
 
+from tests.redis_fixtures import flushed_database
 from tests.service_fixtures import train_tiny_model
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -61,21 +62,10 @@ def clean_environment(**overrides: str) -> dict[str, str]:
     return env | overrides
 
 
-@contextlib.contextmanager
-def flushed_db(db: int) -> Iterator[Redis]:
+def flushed_db(db: int) -> contextlib.AbstractContextManager[Redis]:
     """A client on database `db` of the shared Redis, flushed before and after (skips if absent)."""
     assert db in (13, 14, 15), "reliability tests own databases 13-15 only"
-    client = Redis.from_url(f"{SHARED_REDIS}/{db}", socket_connect_timeout=1.0)
-    try:
-        client.ping()
-    except RedisConnectionError:
-        pytest.skip(f"no Redis server at {SHARED_REDIS}")
-    client.flushdb()
-    try:
-        yield client
-    finally:
-        client.flushdb()
-        client.close()
+    return flushed_database(f"{SHARED_REDIS}/{db}")
 
 
 def tiny_model(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
