@@ -51,10 +51,11 @@ def wait_for(condition: Callable[[], bool], timeout_s: float, what: str) -> floa
 
 
 def long_training_request() -> TrainingRequest:
-    """Seconds of training (300 epochs) after the usual start-up: room for two signals."""
+    """Seconds of training after the usual start-up: room for two signals. The paper recipe
+    has no early stopping, so all 1 000 epochs would run (the test kills it long before)."""
     request = tiny_request(seed=46, train=2000)
     model = request.model.model_copy(update={"params": request.model.params.model_copy(
-        update={"epochs": 300})})  # fmt: skip
+        update={"epochs": 1000, "recipe": "paper"})})  # fmt: skip
     return request.model_copy(update={"model": model})
 
 
