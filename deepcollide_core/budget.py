@@ -271,19 +271,9 @@ def _next_labels(budget: BudgetSpec, labels: int) -> int:
 def _fit(
     request: TrainingRequest, kinematics: SceneKinematics, train: Dataset, validation: Dataset
 ) -> FitResult:
-    from deepcollide_core.models import fit_model
+    from deepcollide_core.models import fit_datasets  # torch: not for spawned labelers
 
-    return fit_model(
-        request.model,
-        kinematics,
-        train.q,
-        train.y,
-        validation.q,
-        validation.y,
-        terms_train=train.terms,
-        terms_val=validation.terms,
-        term_names=train.term_names,
-    )
+    return fit_datasets(request.model, kinematics, train, validation)
 
 
 class _Rounds:

@@ -27,7 +27,7 @@ from deepcollide_core.dataset import Dataset
 from deepcollide_core.evaluation import confusion, predict_proba, time_inference
 from deepcollide_core.fastpath import choose_dtype, serving_module
 from deepcollide_core.kinematics import SceneKinematics
-from deepcollide_core.models import CollisionModel, export_model, fit_model
+from deepcollide_core.models import CollisionModel, export_model, fit_datasets
 from deepcollide_core.registry import Registry
 from deepcollide_core.sampling import BLOCK_SIZE, label_rows
 from deepcollide_core.scene import Scene, StrictModel
@@ -237,16 +237,11 @@ def run_training(
             pybullet_seconds = _time_pybullet(request, scene, labelled.get("test"))
         train, validation = labelled["train"].split(request.dataset.validation_fraction)
         _report(progress, "training", 0.0)
-        fit = fit_model(
+        fit = fit_datasets(
             request.model,
             kinematics,
-            train.q,
-            train.y,
-            validation.q,
-            validation.y,
-            terms_train=train.terms,
-            terms_val=validation.terms,
-            term_names=train.term_names,
+            train,
+            validation,
             progress=lambda fraction: _report(progress, "training", fraction),
         )
         test = labelled.get("test")

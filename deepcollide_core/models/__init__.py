@@ -21,6 +21,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from deepcollide_core.dataset import Dataset
 from deepcollide_core.errors import IncompatibleModel
 from deepcollide_core.kinematics import SceneKinematics
 from deepcollide_core.models.composite import CompositeConfig, CompositeHead, train_composite
@@ -139,6 +140,29 @@ def fit_model(
         )
     return training.train_deepcollide(
         spec.params, kinematics, q_train, y_train, q_val, y_val, progress=progress, device=device
+    )
+
+
+def fit_datasets(
+    spec: DeepCollideSpec | FastronSpec | CompositeSpec,
+    kinematics: SceneKinematics,
+    train: Dataset,
+    validation: Dataset,
+    *,
+    progress: Callable[[float], None] | None = None,
+) -> FitResult:
+    """`fit_model` on labelled datasets, their per-term labels passed along."""
+    return fit_model(
+        spec,
+        kinematics,
+        train.q,
+        train.y,
+        validation.q,
+        validation.y,
+        terms_train=train.terms,
+        terms_val=validation.terms,
+        term_names=train.term_names,
+        progress=progress,
     )
 
 
