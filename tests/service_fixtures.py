@@ -18,30 +18,14 @@ from redis import Redis
 
 from deepcollide_core.pipeline import run_training
 from deepcollide_core.registry import Registry
-from deepcollide_core.spec import TrainingRequest
 from service.app import create_app
 from service.settings import ServiceSettings
-from tests.helpers import one_arm_scene
-from tests.redis_fixtures import flushed_database
+from tests.redis_fixtures import flushed_database, tiny_request
 
 SERVICE_REDIS_URL = "redis://127.0.0.1:6379/12"
 DEAD_REDIS_URL = "redis://127.0.0.1:1/0"
 """Nothing listens on port 1: every connection is refused at once."""
 API_KEY = "test-key-7f3a9c"
-
-
-def tiny_request(train: int = 200, test: int = 100, seed: int = 0) -> TrainingRequest:
-    """1 arm at the origin, 2 obstacles, a 32-wide net trained one epoch: seconds."""
-    return TrainingRequest.model_validate(
-        {
-            "scene": one_arm_scene().model_dump(),
-            "dataset": {"train": train, "test": test, "seed": seed},
-            "model": {
-                "kind": "deepcollide",
-                "params": {"epochs": 1, "hidden": 32, "frequencies": 2},
-            },
-        }
-    )
 
 
 def train_tiny_model(root: Path) -> str:
