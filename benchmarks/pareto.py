@@ -95,7 +95,10 @@ def _paper(ax: Any, cost: str) -> None:
 
 
 def plot_paper(study: Study, rows: list[dict[str, Any]]) -> list[tuple[str, Figure]]:
+    seeds = studies.complete_seeds(rows)
+    rows = [r for r in rows if r["seed"] in seeds]
     configs = studies.per_config(rows, study.group_by)
+    which = f"mean of {studies.seeds_label(seeds)}"
     majority = statistics.fmean(
         {r["seed"]: r["majority_accuracy"] for r in rows}.values()
     )  # one test set per seed
@@ -105,8 +108,10 @@ def plot_paper(study: Study, rows: list[dict[str, Any]]) -> list[tuple[str, Figu
         ("training", "train_seconds", "training seconds (CPU, 2 cores)"),
     ):
         what = "inference time" if cost == "us_per_config" else "training time"
-        fig, (ax,) = studies.claim_figure(f"Accuracy vs {what}, 21 DoF, 30k train / 5k test")
-        studies.scatter(ax, configs, cost, "accuracy", what="one config, mean of seeds")
+        fig, (ax,) = studies.claim_figure(
+            f"Accuracy vs {what}, 21 DoF, 30k train / 5k test ({which})"
+        )
+        studies.scatter(ax, configs, cost, "accuracy", what="one config each")
         _front(ax, configs, cost)
         _paper(ax, cost)
         ax.axhline(majority * 100, color="black", linestyle=":", label="majority rule")
@@ -118,7 +123,7 @@ def plot_paper(study: Study, rows: list[dict[str, Any]]) -> list[tuple[str, Figu
         ax.set_ylabel("test accuracy %")
         studies.outside_legend(ax)
         out.append((suffix, fig))
-    fig, (ax,) = studies.claim_figure("TPR vs TNR, 21 DoF (β = 1 only)")
+    fig, (ax,) = studies.claim_figure(f"TPR vs TNR, 21 DoF, β = 1 only ({which})")
     studies.scatter(ax, configs, "tnr", "tpr", scale=(100.0, 100.0), what="one config")
     ax.scatter(81.9, 89.9, c="tab:blue", label="paper: deepcollide |L|=12 σ=1 β=1",
                **studies.PAPER_MARKER)  # fmt: skip

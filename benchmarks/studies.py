@@ -36,6 +36,7 @@ import hashlib
 import json
 import os
 import platform
+import subprocess
 import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
@@ -409,6 +410,23 @@ def per_config(rows: Sequence[dict[str, Any]], group_by: Sequence[str]) -> list[
     return best_by_validation(rows, group_by=["series", *group_by, "config"])
 
 
+def complete_seeds(rows: Sequence[dict[str, Any]]) -> list[int]:
+    """The seeds every configuration of every series has run on (else the first seed alone):
+    average over these only, so that a budget-cut grid does not compare a 3-seed mean with a
+    1-seed one. Rows of other seeds are left out of the plot, not of the tables."""
+    configs: dict[tuple[str, str], set[int]] = {}
+    for row in rows:
+        configs.setdefault((row["series"], row["config"]), set()).add(row["seed"])
+    common = set.intersection(*configs.values()) if configs else set()
+    if not common and configs:  # a cut grid: the first seed, and the configurations it has
+        common = {min(min(seeds) for seeds in configs.values())}
+    return sorted(common)
+
+
+def seeds_label(seeds: Sequence[int]) -> str:
+    return f"seed{'s' if len(seeds) != 1 else ''} {', '.join(str(s) for s in seeds)}"
+
+
 # Tables --------------------------------------------------------------------------------------
 
 
@@ -582,6 +600,20 @@ def save(fig: Figure, path: Path) -> None:
 # Entry point ---------------------------------------------------------------------------------
 
 
+def _commit() -> str:
+    """The checkout's commit, "+dirty" when tracked files differ from it (the code that ran)."""
+    try:
+        head = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "diff", "--quiet", "HEAD", "--", "deepcollide_core"], cwd=ROOT
+        ).returncode
+    except OSError:
+        return "unknown"
+    return head + ("+dirty" if dirty else "")
+
+
 def _mode(args: argparse.Namespace) -> Mode:
     return "paper" if args.paper else "full" if args.full else "quick"
 
@@ -597,7 +629,13 @@ def main(build: Callable[[Mode], Study], argv: Sequence[str] | None = None) -> i
         "--paper", action="store_true", help="paper sizes, seeds 0-2, the claims' grids (~90 min)"
     )
     mode_flag.add_argument("--full", action="store_true", help="the paper's grids, seeds 0-2")
-    parser.add_argument("--registry", type=Path, default=OUT / "registry")
+    parser.add_argument(
+        "--registry",
+        type=Path,
+        default=None,
+        help="default: benchmarks/out/paper-registry in paper mode (its own: other benchmarks "
+        "retrain their models in benchmarks/out/registry), benchmarks/out/registry otherwise",
+    )
     parser.add_argument("--labels", type=Path, default=LABELS, help="the shared label store")
     parser.add_argument(
         "--budget-minutes",
@@ -614,23 +652,24 @@ def main(build: Callable[[Mode], Study], argv: Sequence[str] | None = None) -> i
     budget = args.budget_minutes
     if budget is None and mode == "paper":
         budget = PAPER_BUDGET_MINUTES
+    registry = args.registry or OUT / ("paper-registry" if mode == "paper" else "registry")
     study = build(mode)
     tag = f"{study.name}-{mode}"
     cells = len({r.model_id for s in study.sweeps for r in expand(s.sweep)})
-    load_before = os.getloadavg()
+    load_before, started_at = os.getloadavg(), datetime.now(timezone.utc).isoformat()
     print(f"{tag}: {len(study.sweeps)} sweeps, {cells} cells; {machine()}; load {load_before}")
     began = time.perf_counter()
     stats = RunStats()
     rows = run_sweeps(
         study.sweeps,
-        Registry(args.registry),
+        Registry(registry),
         budget_seconds=0.0 if args.report_only else None if budget is None else budget * 60,
         stats=stats,
         labels=args.labels,
     )
     seconds = time.perf_counter() - began
     run = {
-        "started_at": datetime.now(timezone.utc).isoformat(),
+        "started_at": started_at,
         "wall_seconds": seconds,
         "labelling_seconds": stats.labelling_seconds,
         "cells": cells,
@@ -641,6 +680,7 @@ def main(build: Callable[[Mode], Study], argv: Sequence[str] | None = None) -> i
         "load_average_before": load_before,
         "load_average_after": os.getloadavg(),
         "machine": machine(),
+        "commit": _commit(),
     }
     out = (RESULTS if mode == "paper" else OUT) / tag
     out.mkdir(parents=True, exist_ok=True)
