@@ -69,7 +69,7 @@ demo: install ## API + worker, train a small scene through HTTP, print predictio
 bench: ## Precision, speed and planning of the default model, then the paper setting (~4 h on 2 cores)
 	$(PYTHON) benchmarks/precision.py --obstacles 10 25 60
 	$(PYTHON) benchmarks/latency.py --registry benchmarks/out/registry --default-run
-	$(PYTHON) benchmarks/planning.py
+	$(PYTHON) benchmarks/planning.py  # precision.py's default models, from benchmarks/out/registry
 	$(PYTHON) benchmarks/headline.py
 	$(PYTHON) benchmarks/beyond.py
 	$(PYTHON) benchmarks/serving.py

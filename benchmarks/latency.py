@@ -23,8 +23,10 @@ are trained here briefly (speed depends on a model's size, not on its accuracy).
 from __future__ import annotations
 
 import argparse
+import cProfile
 import json
 import os
+import pstats
 import statistics
 import subprocess
 import sys
@@ -266,6 +268,39 @@ def profile_rows(registry: Registry, model_id: str, q: np.ndarray) -> str:
     return "\n".join(lines)
 
 
+def python_profile_rows(registry: Registry, model_id: str, q: np.ndarray, batch: int = 20) -> str:
+    """Where a planner-sized `Predictor.predict_proba` call spends its time by Python-level
+    function (cProfile, 200 calls after warm-up): the compiled pass's stages, the products,
+    validation and the glue between them."""
+    predictor = Predictor.load(registry, model_id, "cpu")
+    calls = 200
+    chunks = [q[i * batch : (i + 1) * batch] for i in range(calls)]
+    for chunk in chunks[:20]:
+        predictor.predict_proba(chunk)
+    profiler = cProfile.Profile()
+    profiler.enable()
+    for chunk in chunks:
+        predictor.predict_proba(chunk)
+    profiler.disable()
+    predictor.close()
+    stats = pstats.Stats(profiler)
+    total = stats.total_tt  # type: ignore[attr-defined]
+    rows = sorted(stats.stats.items(), key=lambda item: -item[1][2])  # type: ignore[attr-defined]
+    lines = [
+        f"cProfile, batch {batch}, {calls} calls: {total / calls * 1e3:.2f} ms per call "
+        "under the profiler",
+        "",
+        "| function | calls per call | own ms per call | share |",
+        "|---|---|---|---|",
+    ]
+    for (path, line, name), (_, ncalls, own, _, _) in rows[:12]:
+        where = f"{Path(path).name}:{line}({name})" if line else name
+        lines.append(
+            f"| `{where}` | {ncalls / calls:.1f} | {own / calls * 1e3:.3f} | {own / total:.0%} |"
+        )
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--registry", type=Path, default=None)
@@ -288,6 +323,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     if args.profile:
         print(profile_rows(registry, ids[DEFAULT_MODEL_KIND], q))
+        for batch in (1, 20):
+            print(f"\n{python_profile_rows(registry, ids[DEFAULT_MODEL_KIND], q, batch)}")
         return 0
     results: dict[str, Any] = {"models": ids, "threads": args.threads}
     results["library"] = library_rows(registry, ids, q)

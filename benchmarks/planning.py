@@ -17,11 +17,13 @@ Every returned path is re-checked by PyBullet at `RECHECK_RESOLUTION` rad. Per o
 queries solved, paths truly collision-free (of those solved), median and total planning CPU
 time and the total's ratio to PyBullet's on the same queries (failed queries count their whole
 budget, as they would in a planner), configurations per checker call. CPU time is
-`time.process_time()` in this one process: torch's threads (its default, as the service and
-the other benchmarks run it) all count; PyBullet runs on one thread. The model is trained here
-through `pipeline.run_training` (registry benchmarks/out/planning-registry, reused on a re-run):
-the default kind of a `TrainingRequest` and its default dataset unless `--kind`, `--train`,
-`--test` say otherwise; or it is given by `--model-id` (one per seed) and `--registry`.
+`time.process_time()` in this one process: all of torch's threads count (`--threads`,
+default 1); PyBullet runs on one thread. The model is the one
+`POST /scenes` trains for the seed's scene without a `model` or `dataset` block — the same
+request as precision.py's default-dataset row, so in the shared registry (benchmarks/out/registry)
+precision.py's models are reused and nothing is retrained; `--kind`, `--train`, `--test` train
+another (through `pipeline.run_training`, reused on a re-run), or `--model-id` (one per seed)
+names existing models in `--registry`.
 
     python benchmarks/planning.py             # seeds 0–2, 30 queries, 5 s: about 1 h on 2 cores
     python benchmarks/planning.py --quick     # seed 0, 4 queries, 2 s, 3k labels: a smoke run
@@ -194,10 +196,10 @@ def model_for(seed: int, args: argparse.Namespace, index: int) -> tuple[Registry
     body: dict[str, Any] = {"scene": {"generate": {"robots": 3, "obstacles": 25, "seed": seed}}}
     if args.kind is not None:
         body["model"] = {"kind": args.kind}
-    dataset = TrainingRequest.model_validate(body).dataset  # the kind's default dataset
-    sizes = {"train": args.train, "test": args.test}
-    changes = {"seed": seed} | {k: v for k, v in sizes.items() if v is not None}
-    body["dataset"] = dataset.model_dump() | changes
+    sizes = {k: v for k, v in {"train": args.train, "test": args.test}.items() if v is not None}
+    if sizes:  # else the request a user sends without a dataset block (precision.py's too)
+        dataset = TrainingRequest.model_validate(body).dataset  # the kind's default dataset
+        body["dataset"] = dataset.model_dump() | {"seed": seed} | sizes
     registry = Registry(args.registry)
     model_id = run_training(TrainingRequest.model_validate(body), registry)
     return registry, model_id
@@ -338,7 +340,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         help="model kind to train (default: TrainingRequest's default)",
     )
     parser.add_argument("--model-id", nargs="+", help="existing models, one per seed")
-    parser.add_argument("--registry", type=Path, default=OUT / "planning-registry")
+    parser.add_argument("--registry", type=Path, default=OUT / "registry")
     parser.add_argument("--quick", action="store_true", help="seed 0, 4 queries, 2 s, 3k labels")
     parser.add_argument(
         "--threads",
