@@ -18,14 +18,15 @@ queries solved, paths truly collision-free (of those solved), median and total p
 time and the total's ratio to PyBullet's on the same queries (failed queries count their whole
 budget, as they would in a planner), configurations per checker call. CPU time is
 `time.process_time()` in this one process: all of torch's threads count (`--threads`,
-default 1); PyBullet runs on one thread. The model is the one
-`POST /scenes` trains for the seed's scene without a `model` or `dataset` block — the same
-request as precision.py's default-dataset row, so in the shared registry (benchmarks/out/registry)
-precision.py's models are reused and nothing is retrained; `--kind`, `--train`, `--test` train
-another (through `pipeline.run_training`, reused on a re-run), or `--model-id` (one per seed)
-names existing models in `--registry`.
+default 1); PyBullet runs on one thread. The model is the one `POST /scenes` trains for the
+seed's scene without a `model` or `dataset` block — the same request as precision.py's
+default-dataset row, so in the shared registry (benchmarks/out/registry) precision.py's models
+are reused and nothing is retrained; `--kind`, `--train`, `--test` train another (through
+`pipeline.run_training`, reused on a re-run), or `--model-id` (one per seed) names existing
+models in `--registry`.
 
-    python benchmarks/planning.py             # seeds 0–2, 30 queries, 5 s: about 1 h on 2 cores
+    python benchmarks/planning.py             # seeds 0–2, 30 queries, 5 s: ~15 min on 2 cores
+                                              # with precision.py's models (+ their training)
     python benchmarks/planning.py --quick     # seed 0, 4 queries, 2 s, 3k labels: a smoke run
 """
 
