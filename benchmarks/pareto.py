@@ -95,8 +95,7 @@ def _paper(ax: Any, cost: str) -> None:
 
 
 def plot_paper(study: Study, rows: list[dict[str, Any]]) -> list[tuple[str, Figure]]:
-    seeds = studies.complete_seeds(rows)
-    rows = [r for r in rows if r["seed"] in seeds]
+    seeds = studies.complete_seeds(rows, study.group_by)  # main() plots only these rows
     configs = studies.per_config(rows, study.group_by)
     which = f"mean of {studies.seeds_label(seeds)}"
     majority = statistics.fmean(

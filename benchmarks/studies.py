@@ -410,13 +410,14 @@ def per_config(rows: Sequence[dict[str, Any]], group_by: Sequence[str]) -> list[
     return best_by_validation(rows, group_by=["series", *group_by, "config"])
 
 
-def complete_seeds(rows: Sequence[dict[str, Any]]) -> list[int]:
-    """The seeds every configuration of every series has run on (else the first seed alone):
-    average over these only, so that a budget-cut grid does not compare a 3-seed mean with a
-    1-seed one. Rows of other seeds are left out of the plot, not of the tables."""
-    configs: dict[tuple[str, str], set[int]] = {}
+def complete_seeds(rows: Sequence[dict[str, Any]], group_by: Sequence[str]) -> list[int]:
+    """The seeds every cell (series, configuration and `group_by` values) has run on (else the
+    first seed alone): figures average over these only, so that a budget-cut grid does not
+    draw a 3-seed mean beside 1-seed points. Rows of other seeds stay in the tables."""
+    configs: dict[tuple[Any, ...], set[int]] = {}
     for row in rows:
-        configs.setdefault((row["series"], row["config"]), set()).add(row["seed"])
+        key = (row["series"], row["config"], *(row[k] for k in group_by))
+        configs.setdefault(key, set()).add(row["seed"])
     common = set.intersection(*configs.values()) if configs else set()
     if not common and configs:  # a cut grid: the first seed, and the configurations it has
         common = {min(min(seeds) for seeds in configs.values())}
@@ -701,14 +702,15 @@ def main(build: Callable[[Mode], Study], argv: Sequence[str] | None = None) -> i
     best, fixed_rows = select(rows, study.group_by)
     FIGURES.mkdir(parents=True, exist_ok=True)
     figures = []
-    for suffix, fig in study.plot(study, rows):
+    seeds = complete_seeds(rows, study.group_by)
+    for suffix, fig in study.plot(study, [r for r in rows if r["seed"] in seeds]):
         path = FIGURES / f"{tag}{f'-{suffix}' if suffix else ''}.png"
         save(fig, path)
         figures.append(str(path.relative_to(ROOT)))
     summary = "\n\n".join(
         [
             f"## {study.title} ({mode} mode)",
-            f"Machine: {machine()}, shared with other jobs (load average "
+            f"Machine: {machine()} (load average "
             f"{run['load_average_before'][0]:.1f} before, {run['load_average_after'][0]:.1f} "
             f"after this run). Cells: {len(done)} of {cells} done. Compute over "
             f"{len(runs)} run(s): {compute / 60:.1f} min wall; this run {seconds / 60:.1f} min, "
