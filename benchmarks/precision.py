@@ -12,15 +12,18 @@ rows), never on the test split. Rows, mean ± std over the seeds:
 
 Columns: accuracy / TPR / TNR at P = 0.5, TNR at the operating point certified for TPR 99.5 %
 (with its test TPR), the smallest per-term TPR there (each arm against the obstacles, each
-pair of arms), µs per configuration at batch 5 000 (served path, FK included, re-measured
-for all models back to back after training), train seconds with the label count, PyBullet µs
-per configuration on the same test rows in the same run.
+pair of arms) on the test split and on `TERM_TEST_ROWS` more fresh test-stream rows (the split
+holds too few positives of the rare arm-pair terms to tell 99 % from 94 %), µs per
+configuration at batch 5 000 (served path, FK included, re-measured for all models back to back
+after training), train seconds with the label count, PyBullet µs per configuration on the same
+test rows in the same run.
 
 `--obstacles 10 25 60` adds the scaling study (seed 0): a 30k-label links model per obstacle
 count, the spheres checker and PyBullet, µs per configuration at batch 5 000 and 20, plotted
 to docs/figures/obstacle-scaling.png.
 
     python benchmarks/precision.py                       # ~30 min on 2 cores
+    python benchmarks/precision.py --models "deepcollide-links, default dataset"  # one row
     python benchmarks/precision.py --obstacles 10 25 60  # + ~10 min
 """
 
@@ -41,8 +44,10 @@ import numpy as np
 import torch
 from paper_setting import OUT, mean_std, report
 
-from deepcollide_core.evaluation import time_inference
+from deepcollide_core.dataset import Dataset
+from deepcollide_core.evaluation import predict_proba, time_inference
 from deepcollide_core.fastpath import serving_module
+from deepcollide_core.labeling import Labeler, Rows, label_options
 from deepcollide_core.models import import_model
 from deepcollide_core.pipeline import PYBULLET_TIMING_ROWS, label_request, run_training
 from deepcollide_core.registry import Registry
@@ -51,6 +56,9 @@ from deepcollide_core.spec import TrainingRequest
 
 FIGURES = Path(__file__).resolve().parents[1] / "docs" / "figures"
 SAFETY = 0.995
+TERM_TEST_ROWS = 100_000
+"""Fresh uniform test-stream rows, after the test split's own, that every OR-term's TPR is also
+measured on (the rare arm-pair terms have a few hundred positives there)."""
 
 
 def requests(seed: int, obstacles: int = 25) -> dict[str, TrainingRequest]:
@@ -72,7 +80,37 @@ def operating_point(evaluation: dict[str, Any]) -> dict[str, Any]:
     return next(p for p in evaluation["operating_points"] if p["target_tpr"] == SAFETY)
 
 
-def figures(evaluation: dict[str, Any], labels: int) -> dict[str, float | None]:
+def term_test_positives(registry: Registry, model_id: str) -> Dataset:
+    """The colliding rows among `TERM_TEST_ROWS` fresh test-stream rows of a model's scene
+    (contact labels: the same for every model of one scene and seed)."""
+    manifest = registry.get_manifest(model_id)
+    dataset = manifest.request.dataset
+    scene = registry.get_scene(manifest.scene_id)
+    with Labeler(scene, label_options(manifest.request)) as labeler:
+        rows = labeler.rows(Rows.of(dataset, "test", dataset.test, dataset.test + TERM_TEST_ROWS))
+    return rows.rows(rows.y == 1)
+
+
+def term_tprs(registry: Registry, model_id: str, positives: Dataset) -> dict[str, Any]:
+    """Each OR-term's TPR, and its positives, on `positives` at the certified 99.5 % threshold."""
+    threshold = operating_point(registry.get_manifest(model_id).evaluation.model_dump())[
+        "threshold"
+    ]
+    if threshold is None:
+        return {}
+    tensors, manifest = registry.load_model(model_id)
+    prob = predict_proba(import_model(tensors, manifest.architecture), positives.q, device="cpu")
+    caught = prob >= threshold
+    return {
+        name: {"positives": int(column.sum()), "tpr": float(caught[column == 1].mean())}
+        for name, column in zip(positives.term_names, positives.terms.T, strict=True)
+        if column.any()
+    }
+
+
+def figures(
+    evaluation: dict[str, Any], labels: int, more_terms: dict[str, Any]
+) -> dict[str, float | None]:
     point = operating_point(evaluation)
     test = point.get("test") or {}
     terms = [t["tpr"] for t in (test.get("terms") or {}).values() if t["tpr"] is not None]
@@ -83,6 +121,11 @@ def figures(evaluation: dict[str, Any], labels: int) -> dict[str, float | None]:
         "tnr_at_safety": test.get("tnr"),
         "tpr_at_safety": test.get("tpr"),
         "min_term_tpr_at_safety": min(terms) if terms else None,
+        "min_term_tpr_more_rows": min((t["tpr"] for t in more_terms.values()), default=None),
+        "fewest_term_positives_more_rows": min(
+            (t["positives"] for t in more_terms.values()), default=None
+        ),
+        "term_top_up_rows": evaluation.get("term_top_up_rows"),
         "us_served": evaluation["inference_seconds_per_config"]["cpu"] * 1e6,
         "train_seconds": evaluation["train_seconds"],
         "labels": labels,
@@ -138,7 +181,8 @@ def retime(
 def table(rows: dict[str, list[dict[str, float | None]]]) -> str:
     header = (
         "| model | labels | accuracy % | TPR % | TNR % | TNR % at certified TPR 99.5 % (test TPR) "
-        "| min per-term TPR % there | µs/config, batch 5 000 | train s | PyBullet µs/config |\n"
+        "| min per-term TPR % there (test split / +100k test rows, fewest positives) "
+        "| µs/config, batch 5 000 | train s | PyBullet µs/config |\n"
         "|---|---|---|---|---|---|---|---|---|---|"
     )
     lines = [header]
@@ -153,6 +197,8 @@ def table(rows: dict[str, list[dict[str, float | None]]]) -> str:
             f"| {name} | {labels:,.0f} | {col('accuracy')} | {col('tpr', digits=1)} "
             f"| {col('tnr', digits=1)} | {col('tnr_at_safety', digits=1)} "
             f"({col('tpr_at_safety', digits=2)}) | {col('min_term_tpr_at_safety', digits=1)} "
+            f"/ {col('min_term_tpr_more_rows', digits=1)} "
+            f"({col('fewest_term_positives_more_rows', 1.0, 0)}) "
             f"| {col('us_served', 1.0, 1)} | {col('train_seconds', 1.0, 0)} "
             f"| {col('pybullet_us', 1.0, 0)} |"
         )
@@ -209,11 +255,16 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--obstacles", type=int, nargs="*", default=[])
+    parser.add_argument(
+        "--models", nargs="+", default=list(requests(0)), help="the rows to run (default: all)"
+    )
     args = parser.parse_args(argv)
     registry = Registry(OUT / "registry")
     trained: dict[str, list[str]] = {}
     for seed in args.seeds:
         for name, request in requests(seed).items():
+            if name not in args.models:
+                continue
             began = time.perf_counter()
             model_id = run_training(request, registry)
             trained.setdefault(name, []).append(model_id)
@@ -222,11 +273,17 @@ def main(argv: list[str] | None = None) -> int:
             print(f"seed {seed}, {name}: accuracy {accuracy:.4f} ({seconds:.0f} s)", flush=True)
     timings = retime(registry, trained)
     rows: dict[str, list[dict[str, float | None]]] = {}
+    first = next(iter(trained.values()))
+    more_rows = [term_test_positives(registry, model_id) for model_id in first]
     for name, ids in trained.items():
         for index, model_id in enumerate(ids):
             manifest = registry.get_manifest(model_id)
+            more_terms = term_tprs(registry, model_id, more_rows[index])
+            print(f"{name}, seed {args.seeds[index]}: per-term TPR on more rows {more_terms}")
             row = figures(
-                manifest.evaluation.model_dump(), manifest.sizes.train + manifest.sizes.validation
+                manifest.evaluation.model_dump(),
+                manifest.sizes.train + manifest.sizes.validation,
+                more_terms,
             )
             row["us_served"] = timings[name][index][5_000]
             row["pybullet_us"] = timings["pybullet"][index][5_000]

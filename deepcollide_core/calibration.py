@@ -7,7 +7,9 @@ k of its P colliding rows; the one-sided Clopper–Pearson bound turns (k, P) in
 on the true TPR that holds with probability ≥ `CONFIDENCE` over the draw of the split. The
 stored threshold of a target is the highest one whose bound reaches it, overall and for every
 OR-term (each arm against the obstacles, each pair of arms) with enough positives to certify
-on its own; terms too rare to certify are reported as such. A target no threshold can certify
+on its own; terms too rare to certify are reported as such. A rare term's positives among
+top-up rows (`labeling.term_top_up`, fresh uniform rows labelled after the split) join its own
+certification, not the overall one. A target no threshold can certify
 stores `threshold: None` and the number of calibration labels that would certify it
 (`labels_to_certify`), which is what the predictor's refusal says.
 
@@ -34,6 +36,7 @@ from deepcollide_core.decision import DEFAULT_THRESHOLD, collides
 __all__ = [
     "CONFIDENCE",
     "SAFETY_TARGETS",
+    "TermRows",
     "VERIFY_TARGET_AGREEMENT",
     "band_performance",
     "calibrate",
@@ -43,6 +46,7 @@ __all__ = [
     "lower_bound",
     "operating_point",
     "rates",
+    "term_scores",
     "upper_bound",
 ]
 
@@ -52,6 +56,10 @@ SAFETY_TARGETS = (0.99, 0.995, 0.999)
 """Target TPRs every model certifies (or says what certifying them would take)."""
 VERIFY_TARGET_AGREEMENT = 0.9995
 """Agreement with PyBullet the verify band is certified for."""
+
+TermRows = tuple[np.ndarray, np.ndarray]
+"""(probabilities (m,), joins (m, T) bool) of top-up rows: `joins[i, t]` says row i is a
+positive of term t that joins t's certification (`labeling.TermTopUp`)."""
 
 
 def lower_bound(successes: int, trials: int, confidence: float = CONFIDENCE) -> float:
@@ -110,19 +118,28 @@ def rates(prob: np.ndarray, y: np.ndarray, threshold: float) -> dict[str, float 
     return {"tpr": tpr, "tnr": tnr}
 
 
+def term_scores(
+    prob: np.ndarray, terms: np.ndarray, extra: TermRows | None = None
+) -> list[np.ndarray]:
+    """Per OR-term, the probabilities of its positive rows, with those `extra` adds."""
+    scores = [prob[terms[:, t] == 1] for t in range(terms.shape[1])]
+    if extra is not None:
+        extra_prob, joins = extra
+        scores = [np.concatenate([own, extra_prob[joins[:, t]]]) for t, own in enumerate(scores)]
+    return scores
+
+
 def _term_rates(
-    prob: np.ndarray, terms: np.ndarray, names: Sequence[str], threshold: float
+    scores: Sequence[np.ndarray], names: Sequence[str], threshold: float
 ) -> dict[str, dict[str, Any]]:
     """Per OR-term: its positives and the share of them called colliding (for any reason)."""
-    predicted = collides(prob, threshold)
     out: dict[str, dict[str, Any]] = {}
-    for t, name in enumerate(names):
-        positive = terms[:, t] == 1
-        caught = int(predicted[positive].sum())
+    for positives, name in zip(scores, names, strict=True):
+        caught = int(collides(positives, threshold).sum())
         out[name] = {
-            "positives": int(positive.sum()),
-            "tpr": caught / int(positive.sum()) if positive.any() else None,
-            "tpr_lower_bound": lower_bound(caught, int(positive.sum())),
+            "positives": len(positives),
+            "tpr": caught / len(positives) if len(positives) else None,
+            "tpr_lower_bound": lower_bound(caught, len(positives)),
         }
     return out
 
@@ -134,8 +151,10 @@ def operating_point(
     names: Sequence[str],
     target: float,
     confidence: float = CONFIDENCE,
+    extra: TermRows | None = None,
 ) -> dict[str, Any]:
-    """One certified safety level on calibration rows (prob, y, per-term labels)."""
+    """One certified safety level on calibration rows (prob, y, per-term labels), each term's
+    with the positives `extra` adds to it."""
     overall = certified_threshold(prob, y == 1, target, confidence)
     point: dict[str, Any] = {
         "target_tpr": target,
@@ -147,8 +166,9 @@ def operating_point(
         return {**point, "threshold": None}
     candidates = [overall]
     uncertified = []
-    for t, name in enumerate(names):
-        term = certified_threshold(prob, terms[:, t] == 1, target, confidence)
+    scores = term_scores(prob, terms, extra)
+    for positives, name in zip(scores, names, strict=True):
+        term = certified_threshold(positives, np.ones(len(positives), bool), target, confidence)
         if term is None:
             uncertified.append(name)
         else:
@@ -163,7 +183,7 @@ def operating_point(
         "terms_too_rare_to_certify": uncertified,
         "calibration": {
             **rates(prob, y, threshold),
-            "terms": _term_rates(prob, terms, names, threshold),
+            "terms": _term_rates(scores, names, threshold),
         },
     }
 
@@ -220,11 +240,15 @@ def calibrate(
     calibration: tuple[np.ndarray, np.ndarray, np.ndarray],
     names: Sequence[str],
     test: tuple[np.ndarray, np.ndarray, np.ndarray] | None,
+    extra: TermRows | None = None,
 ) -> dict[str, Any]:
     """Everything the manifest stores: the certified operating points and verify band, from
-    (probabilities, labels, per-term labels) of the calibration split, with test figures."""
+    (probabilities, labels, per-term labels) of the calibration split and the rare terms'
+    top-up rows `extra`, with test figures."""
     prob, y, terms = calibration
-    points = [operating_point(prob, y, terms, names, target) for target in SAFETY_TARGETS]
+    points = [
+        operating_point(prob, y, terms, names, target, extra=extra) for target in SAFETY_TARGETS
+    ]
     limits = certified_band(prob, y)
     band: dict[str, Any] | None = None
     if limits is not None:
@@ -242,7 +266,9 @@ def calibrate(
             if point["threshold"] is not None:
                 point["test"] = {
                     **rates(test_prob, test_y, point["threshold"]),
-                    "terms": _term_rates(test_prob, test_terms, names, point["threshold"]),
+                    "terms": _term_rates(
+                        term_scores(test_prob, test_terms), names, point["threshold"]
+                    ),
                 }
         if band is not None:
             band["test"] = band_performance(

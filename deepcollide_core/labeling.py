@@ -9,6 +9,9 @@ The test and calibration splits are always sampled uniformly (`split_sampling`):
 the certified operating points are about the distribution a planner queries, whatever the
 training distribution was.
 
+An OR-term the calibration split holds few positives of (a pair of arms that rarely meet) gets
+more calibration rows (`term_top_up`), so that its TPR can be certified too.
+
 Big batches (at least `PARALLEL_MIN_ROWS` rows, on a machine with more than one CPU) go to a
 pool of spawned processes, one PyBullet world each. Spawned workers import this module, so it
 imports nothing that pulls in torch: a worker starts in well under a second.
@@ -37,19 +40,24 @@ from deepcollide_core.types import StrictModel
 
 __all__ = [
     "PARALLEL_MIN_ROWS",
+    "TERM_TOP_UP_FACTOR",
     "ChunkSpec",
     "Labeler",
     "Rows",
     "RowsDone",
+    "TermTopUp",
     "WorldFactory",
     "label_chunk",
     "label_options",
     "plan_chunks",
     "split_sampling",
+    "term_top_up",
 ]
 
 PARALLEL_MIN_ROWS = 2 * BLOCK_SIZE
 """Smaller batches are labelled in this process: a pool round trip would cost more."""
+TERM_TOP_UP_FACTOR = 10
+"""A term top-up labels at most this many times the calibration split's rows more."""
 
 RowsDone = Callable[[int], None]
 """Told how many rows were just labelled, once per block."""
@@ -250,3 +258,51 @@ def label_chunk(
     scene = resolve_scene(request.scene)
     with Labeler(scene, label_options(request), workers=1, open_world=open_world) as labeler:
         return labeler.rows(Rows.of(request.dataset, chunk.split, chunk.start, chunk.stop))
+
+
+@dataclass(frozen=True)
+class TermTopUp:
+    """Calibration-stream rows labelled after the calibration split (`term_top_up`): `rows`
+    are the ones kept, `joins[i, t]` whether row i is a positive of term t that joins t's
+    certification, `labelled` how many rows were labelled in all."""
+
+    rows: Dataset
+    joins: np.ndarray
+    labelled: int
+
+
+def term_top_up(request: TrainingRequest, scene: Scene, terms: np.ndarray) -> TermTopUp | None:
+    """More calibration rows for the OR-terms with fewer than `dataset.term_positives` of the
+    positives `terms` (the calibration split's per-term labels) holds, none if every term has
+    enough or has none (a term never seen colliding is left too rare to certify).
+
+    Fresh uniform rows of the calibration stream, after the split's own, are labelled (contacts
+    only: certification needs the labels) one split-sized chunk at a time while a term is
+    short, up to `TERM_TOP_UP_FACTOR` × the split. A short term's positives in a chunk all join
+    its certification. Which chunks count for a term depends only on how many of its positives
+    came before, never on the rows themselves, so its positives stay independent draws of the
+    configurations where it collides: what its TPR is about."""
+    dataset = request.dataset
+    size, wanted = dataset.calibration, dataset.term_positives
+    if dataset.source is not None or not size or not wanted or not len(terms):
+        return None
+    counts = terms.sum(axis=0).astype(np.int64)
+    chunk = max(size, PARALLEL_MIN_ROWS)
+    start, limit = size, size + TERM_TOP_UP_FACTOR * size
+    kept: list[Dataset] = []
+    joins: list[np.ndarray] = []
+    with Labeler(scene, label_options(request)) as labeler:
+        while start < limit:
+            short = (counts > 0) & (counts < wanted)
+            if not short.any():
+                break
+            part = labeler.rows(Rows.of(dataset, "calibration", start, min(start + chunk, limit)))
+            start += len(part)
+            joined = (part.terms == 1) & short
+            counts += joined.sum(axis=0)
+            keep = joined.any(axis=1)
+            kept.append(part.rows(keep))
+            joins.append(joined[keep])
+    if not kept:
+        return None
+    return TermTopUp(Dataset.concatenate(kept), np.concatenate(joins), start - size)

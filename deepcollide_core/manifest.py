@@ -133,6 +133,8 @@ class Evaluation(Record):
     inference_seconds_per_config: InferenceSeconds | None = None
     serving_dtype: ServingDtype | None = None
     calibration_size: int | None = None
+    term_top_up_rows: int | None = None
+    """Calibration rows labelled after the split for rare OR-terms (`labeling.term_top_up`)."""
     operating_points: list[OperatingPoint] = []
     verification_band: VerificationBand | None = None
 

@@ -28,7 +28,7 @@ from deepcollide_core.decision import collides
 from deepcollide_core.evaluation import confusion, predict_proba, time_inference
 from deepcollide_core.fastpath import choose_dtype, serving_module
 from deepcollide_core.kinematics import SceneKinematics
-from deepcollide_core.labeling import Labeler, Rows, label_options
+from deepcollide_core.labeling import Labeler, Rows, TermTopUp, label_options, term_top_up
 from deepcollide_core.manifest import (
     MANIFEST_SCHEMA_VERSION,
     Evaluation,
@@ -129,13 +129,14 @@ def evaluate(
     pybullet_seconds: float | None,
     train_seconds: float,
     calibration: Dataset | None = None,
+    top_up: TermTopUp | None = None,
 ) -> dict[str, Any]:
     """The `evaluation` block of `GET /models/{id}/metrics` (README, HTTP contract), plus operating
     points and timings.
 
     Thresholds and the verify band are certified on `calibration` (calibration.py; without
-    one nothing is certified and each point says how many labels would certify it); `test`
-    is only scored.
+    one nothing is certified and each point says how many labels would certify it), rare
+    terms also on their `top_up` positives; `test` is only scored.
     """
     val_probabilities = predict_proba(model, validation.q, device="cpu")
     val_matrix = confusion(validation.y, collides(val_probabilities))
@@ -151,7 +152,11 @@ def evaluate(
         np.zeros((0, len(validation.term_names)), dtype=np.uint8),
     )
     scored_test = _scored(model, test)
-    evaluation.update(calibrate(scored_calibration, validation.term_names, scored_test))
+    extra = None
+    if top_up is not None:
+        extra = predict_proba(model, top_up.rows.q, device="cpu"), top_up.joins
+        evaluation["term_top_up_rows"] = top_up.labelled
+    evaluation.update(calibrate(scored_calibration, validation.term_names, scored_test, extra))
     if model.kind in CLEARANCE_LOGIT_KINDS:  # their thresholds are clearance margins: say which
         for point in evaluation["operating_points"]:
             if point["threshold"] is not None:
@@ -256,6 +261,7 @@ def run_training(
         test = labelled.get("test")
         calibration = labelled.get("calibration")
     _report(progress, "evaluating", 0.0)
+    top_up = None if calibration is None else term_top_up(request, scene, calibration.terms)
     evaluation = evaluate(
         fit.model,
         test,
@@ -263,6 +269,7 @@ def run_training(
         pybullet_seconds,
         fit.train_seconds,
         calibration=calibration,
+        top_up=top_up,
     )
     evaluation["train_size"] = len(train)
     _report(progress, "publishing", 0.97)

@@ -119,7 +119,10 @@ class DatasetSpec(StrictModel):
 
     `calibration` fresh uniform configurations are labelled for the certified operating points
     (calibration.py): the default, 20 000, certifies a TPR of 0.999 at 95 % confidence for
-    scenes where at least 15 % of configurations collide (3 000 positives with no miss).
+    scenes where at least 15 % of configurations collide (3 000 positives with no miss). An
+    OR-term (an arm against the obstacles, a pair of arms) with fewer than `term_positives`
+    positives there gets more fresh uniform calibration rows (`labeling.term_top_up`, at most
+    ten times the split), so that rare terms are certified too; 0 turns the top-up off.
 
     `from` (`source` in Python) names an uploaded dataset (`POST /datasets`): its rows are
     shuffled with `seed` and split into `test`, `calibration` and `train` rows (the service and
@@ -132,6 +135,7 @@ class DatasetSpec(StrictModel):
     train: Annotated[int, Strict(), Field(ge=10, le=MAX_TRAIN_SAMPLES)] = 30_000
     test: Annotated[int, Strict(), Field(ge=0, le=MAX_TEST_SAMPLES)] = 5_000
     calibration: Annotated[int, Strict(), Field(ge=0, le=MAX_TEST_SAMPLES)] = 20_000
+    term_positives: Annotated[int, Strict(), Field(ge=0, le=MAX_TEST_SAMPLES)] = 1_000
     sampling: Sampling = "uniform"
     seed: Seed = 0
     validation_fraction: Annotated[FiniteFloat, Field(gt=0.0, lt=0.5)] = 0.05
@@ -155,6 +159,8 @@ class DatasetSpec(StrictModel):
             != type(self).model_fields["max_penetration"].default,
             "self_collision": self.self_collision,
             "floor": self.floor,
+            "term_positives": self.term_positives
+            != type(self).model_fields["term_positives"].default,
         }
         given = [name for name, set_ in labelling.items() if set_]
         if given:

@@ -76,6 +76,31 @@ def test_operating_point_also_holds_for_every_certifiable_term() -> None:
     assert point["terms_too_rare_to_certify"] == []
 
 
+def test_top_up_positives_certify_a_rare_term_without_touching_the_overall_bound() -> None:
+    rng = np.random.default_rng(5)
+    n = 20_000
+    terms = np.zeros((n, 2), dtype=np.uint8)
+    terms[:, 0] = rng.random(n) < 0.4
+    terms[:40, 1] = 1  # 40 positives: too few to certify 0.99 (that takes 299 with no miss)
+    y = terms.max(axis=1)
+    prob = np.clip(0.3 + 0.6 * y + rng.normal(0, 0.05, n), 0, 1)
+    names = ["arm0-env", "arm0-arm1"]
+    alone = operating_point(prob, y, terms, names, 0.99)
+    assert alone["terms_too_rare_to_certify"] == ["arm0-arm1"]
+    # top-up rows: 600 more positives of the rare term, scored lower than the others
+    extra_prob = np.clip(rng.normal(0.75, 0.05, 700), 0, 1)
+    joins = np.zeros((700, 2), dtype=bool)
+    joins[:600, 1] = True  # the last 100 rows join no term: they must not count
+    point = operating_point(prob, y, terms, names, 0.99, extra=(extra_prob, joins))
+    assert point["terms_too_rare_to_certify"] == []
+    assert point["positives"] == alone["positives"]  # the overall bound is the split's own
+    rare = point["calibration"]["terms"]["arm0-arm1"]
+    assert rare["positives"] == 640
+    scores = np.concatenate([prob[:40], extra_prob[:600]])
+    assert lower_bound(int((scores >= point["threshold"]).sum()), 640) >= 0.99
+    assert point["threshold"] < alone["threshold"]  # the rare term's lower scores pull it down
+
+
 def test_band_is_narrowest_certified_band() -> None:
     rng = np.random.default_rng(3)
     n = 20_000

@@ -5,10 +5,17 @@ from __future__ import annotations
 import numpy as np
 
 from deepcollide_core.dataset import Dataset
-from deepcollide_core.labeling import Labeler, Rows, label_options, split_sampling
+from deepcollide_core.labeling import (
+    TERM_TOP_UP_FACTOR,
+    Labeler,
+    Rows,
+    label_options,
+    split_sampling,
+    term_top_up,
+)
 from deepcollide_core.sampling import uniform
-from deepcollide_core.spec import resolve_scene
-from tests.helpers import tiny_request
+from deepcollide_core.spec import TrainingRequest, resolve_scene
+from tests.helpers import tiny_request, two_arm_scene
 
 
 def test_the_test_split_is_uniform_whatever_the_training_sampling() -> None:
@@ -38,3 +45,31 @@ def test_pool_labels_equal_in_process_labels() -> None:
         assert isinstance(got, Dataset) and len(got) == len(want)
         assert np.array_equal(got.q, want.q) and np.array_equal(got.y, want.y)
         assert np.array_equal(got.terms, want.terms)
+
+
+def test_term_top_up_adds_calibration_stream_rows_for_the_short_terms_only() -> None:
+    dataset = {"train": 10, "test": 0, "calibration": 1000, "term_positives": 150}
+    request = TrainingRequest.model_validate(
+        {"scene": two_arm_scene().model_dump(), "dataset": dataset}
+    )
+    scene = resolve_scene(request.scene)
+    with Labeler(scene, label_options(request), workers=1) as labeler:
+        split = labeler.rows(Rows.of(request.dataset, "calibration", 0, 1000))
+        counts = split.terms.sum(axis=0)
+        short = (counts > 0) & (counts < 150)
+        assert short.any() and not short.all()  # the scene has both kinds of term
+        top_up = term_top_up(request, scene, split.terms)
+        assert top_up is not None and 0 < top_up.labelled <= TERM_TOP_UP_FACTOR * 1000
+        stream = labeler.rows(Rows.of(request.dataset, "calibration", 1000, 1000 + top_up.labelled))
+    assert not top_up.joins[:, ~short].any()  # a term with enough positives gets none
+    assert np.array_equal(top_up.joins, top_up.rows.terms.astype(bool) & top_up.joins)
+    kept = {row.tobytes() for row in stream.q[(stream.terms[:, short] == 1).any(axis=1)]}
+    assert {row.tobytes() for row in top_up.rows.q} <= kept  # the stream's own rows, no others
+    reached = counts + top_up.joins.sum(axis=0)
+    assert ((reached >= 150) | ~short).all() or top_up.labelled == TERM_TOP_UP_FACTOR * 1000
+    # nothing to do: enough positives everywhere, or the top-up turned off
+    assert term_top_up(request, scene, np.ones((1000, 3), dtype=np.uint8)) is None
+    off = request.model_copy(
+        update={"dataset": request.dataset.model_copy(update={"term_positives": 0})}
+    )
+    assert term_top_up(off, scene, split.terms) is None

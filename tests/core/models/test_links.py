@@ -26,7 +26,7 @@ from deepcollide_core.predictor import Predictor
 from deepcollide_core.registry import Registry
 from deepcollide_core.scene import resolve_urdf
 from deepcollide_core.simulation import CollisionWorld
-from deepcollide_core.spec import TrainingRequest
+from deepcollide_core.spec import DatasetSpec, TrainingRequest
 from deepcollide_core.training.links import focus
 from tests.helpers import two_arm_scene
 
@@ -223,3 +223,20 @@ def test_focus_visits_every_near_pair_and_weights_the_thinned_far_ones() -> None
     assert near <= set(picked.tolist()) and len(picked) == 3 + round(0.5 * 5)
     torch.testing.assert_close(targets[:, 2], torch.tensor([2.0, 1, 1, 1, 2, 2, 2, 2]))
     assert focus(targets.clone(), far_fraction=1.0) is None
+
+
+def test_rare_terms_get_top_up_rows_and_are_certified(trained: tuple[Registry, str]) -> None:
+    registry, model_id = trained
+    evaluation = registry.get_manifest(model_id).evaluation
+    assert evaluation.term_top_up_rows  # 4 000 calibration rows hold < 1 000 positives a term
+    wanted = DatasetSpec().term_positives
+    for point in evaluation.operating_points:
+        if point.threshold is None:
+            continue
+        extra = point.model_extra or {}
+        terms = extra["calibration"]["terms"]
+        assert all(term["positives"] >= wanted for term in terms.values())
+        certified = [name for name in terms if name not in extra["terms_too_rare_to_certify"]]
+        assert certified  # topped-up terms certify on their own positives
+        for name in certified:
+            assert terms[name]["tpr_lower_bound"] >= point.target_tpr
