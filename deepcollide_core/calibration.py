@@ -5,9 +5,12 @@ colliding". The pipeline labels a dedicated calibration split of fresh uniform c
 (`DatasetSpec.calibration`), never trained or selected on. At a threshold t the model catches
 k of its P colliding rows; the one-sided Clopper–Pearson bound turns (k, P) into a lower bound
 on the true TPR that holds with probability ≥ `CONFIDENCE` over the draw of the split. The
-stored threshold of a target is the highest one whose bound reaches it, overall and for every
-OR-term (each arm against the obstacles, each pair of arms) with enough positives to certify
-on its own; terms too rare to certify are reported as such. A rare term's positives among
+stored threshold of a target is the highest one whose bound reaches it overall and whose
+bound for every OR-term (each arm against the obstacles, each pair of arms) with enough
+positives to certify on its own reaches `TERM_TPR_TARGET` (or the target, if lower); terms too
+rare to certify are reported as such. A term's own bound rests on far fewer positives than the
+overall one, so certifying each term at the overall target would lower the threshold much
+more than the term's TPR needs. A rare term's positives among
 top-up rows (`labeling.term_top_up`, fresh uniform rows labelled after the split) join its own
 certification, not the overall one. A target no threshold can certify
 stores `threshold: None` and the number of calibration labels that would certify it
@@ -36,6 +39,7 @@ from deepcollide_core.decision import DEFAULT_THRESHOLD, collides
 __all__ = [
     "CONFIDENCE",
     "SAFETY_TARGETS",
+    "TERM_TPR_TARGET",
     "TermRows",
     "VERIFY_TARGET_AGREEMENT",
     "band_performance",
@@ -54,6 +58,9 @@ CONFIDENCE = 0.95
 """Probability over the calibration draw that a certified bound holds."""
 SAFETY_TARGETS = (0.99, 0.995, 0.999)
 """Target TPRs every model certifies (or says what certifying them would take)."""
+TERM_TPR_TARGET = 0.99
+"""The TPR every certifiable OR-term is certified for at each operating point (at most the
+point's own target): no arm, and no pair of arms, may be missed more than 1 % of the time."""
 VERIFY_TARGET_AGREEMENT = 0.9995
 """Agreement with PyBullet the verify band is certified for."""
 
@@ -153,8 +160,9 @@ def operating_point(
     confidence: float = CONFIDENCE,
     extra: TermRows | None = None,
 ) -> dict[str, Any]:
-    """One certified safety level on calibration rows (prob, y, per-term labels), each term's
-    with the positives `extra` adds to it."""
+    """One certified safety level on calibration rows (prob, y, per-term labels): `target`
+    overall, `TERM_TPR_TARGET` (at most `target`) for each term on its positives and those
+    `extra` adds to it."""
     overall = certified_threshold(prob, y == 1, target, confidence)
     point: dict[str, Any] = {
         "target_tpr": target,
@@ -167,8 +175,11 @@ def operating_point(
     candidates = [overall]
     uncertified = []
     scores = term_scores(prob, terms, extra)
+    term_target = min(target, TERM_TPR_TARGET)
     for positives, name in zip(scores, names, strict=True):
-        term = certified_threshold(positives, np.ones(len(positives), bool), target, confidence)
+        term = certified_threshold(
+            positives, np.ones(len(positives), bool), term_target, confidence
+        )
         if term is None:
             uncertified.append(name)
         else:
@@ -180,6 +191,7 @@ def operating_point(
         "threshold": threshold,
         "misses": point["positives"] - caught,
         "tpr_lower_bound": lower_bound(caught, point["positives"], confidence),
+        "term_target_tpr": term_target,
         "terms_too_rare_to_certify": uncertified,
         "calibration": {
             **rates(prob, y, threshold),

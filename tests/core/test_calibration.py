@@ -6,6 +6,7 @@ from scipy.stats import beta, binom
 
 from deepcollide_core.calibration import (
     CONFIDENCE,
+    TERM_TPR_TARGET,
     band_performance,
     calibrate,
     certified_band,
@@ -72,7 +73,7 @@ def test_operating_point_also_holds_for_every_certifiable_term() -> None:
     for t in range(2):
         positive = terms[:, t] == 1
         caught = int((prob[positive] >= point["threshold"]).sum())
-        assert lower_bound(caught, int(positive.sum())) >= 0.995
+        assert lower_bound(caught, int(positive.sum())) >= point["term_target_tpr"]
     assert point["terms_too_rare_to_certify"] == []
 
 
@@ -99,6 +100,28 @@ def test_top_up_positives_certify_a_rare_term_without_touching_the_overall_bound
     scores = np.concatenate([prob[:40], extra_prob[:600]])
     assert lower_bound(int((scores >= point["threshold"]).sum()), 640) >= 0.99
     assert point["threshold"] < alone["threshold"]  # the rare term's lower scores pull it down
+
+
+def test_each_term_is_certified_for_the_term_target_not_the_overall_one() -> None:
+    rng = np.random.default_rng(6)
+    n = 20_000
+    terms = np.zeros((n, 2), dtype=np.uint8)
+    terms[:, 0] = rng.random(n) < 0.4
+    terms[-1_000:, 1] = 1  # 1 000 positives of a harder term, scored lower
+    y = terms.max(axis=1)
+    prob = np.clip(0.3 + 0.6 * y + rng.normal(0, 0.05, n), 0, 1)
+    prob[-1_000:] = np.clip(rng.normal(0.75, 0.1, 1_000), 0, 1)
+    point = operating_point(prob, y, terms, ["arm0-env", "arm0-arm1"], 0.995)
+    hard = prob[terms[:, 1] == 1]
+    at_term_target = certified_threshold(hard, np.ones(1_000, bool), TERM_TPR_TARGET)
+    at_overall_target = certified_threshold(hard, np.ones(1_000, bool), 0.995)
+    overall = certified_threshold(prob, y == 1, 0.995)
+    assert at_term_target is not None and at_overall_target is not None and overall is not None
+    assert point["term_target_tpr"] == TERM_TPR_TARGET < 0.995
+    assert at_overall_target < at_term_target < overall  # the term binds, at its own target
+    assert point["threshold"] == at_term_target
+    assert point["calibration"]["terms"]["arm0-arm1"]["tpr_lower_bound"] >= TERM_TPR_TARGET
+    assert operating_point(prob, y, terms, ["a", "b"], 0.9)["term_target_tpr"] == 0.9
 
 
 def test_band_is_narrowest_certified_band() -> None:

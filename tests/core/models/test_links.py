@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 
+from deepcollide_core.calibration import TERM_TPR_TARGET
 from deepcollide_core.fastlinks import FastLinks
 from deepcollide_core.geometry.distances import point_box_distance
 from deepcollide_core.geometry.links import link_geometries
@@ -239,4 +240,8 @@ def test_rare_terms_get_top_up_rows_and_are_certified(trained: tuple[Registry, s
         certified = [name for name in terms if name not in extra["terms_too_rare_to_certify"]]
         assert certified  # topped-up terms certify on their own positives
         for name in certified:
-            assert terms[name]["tpr_lower_bound"] >= point.target_tpr
+            assert (
+                terms[name]["tpr_lower_bound"]
+                >= extra["term_target_tpr"]
+                == min(point.target_tpr, TERM_TPR_TARGET)
+            )
