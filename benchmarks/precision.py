@@ -22,7 +22,7 @@ test rows in the same run.
 count, the spheres checker and PyBullet, µs per configuration at batch 5 000 and 20, plotted
 to docs/figures/obstacle-scaling.png.
 
-    python benchmarks/precision.py                       # ~30 min on 2 cores
+    python benchmarks/precision.py                       # ~40 min on 2 cores
     python benchmarks/precision.py --models "deepcollide-links, default dataset"  # one row
     python benchmarks/precision.py --obstacles 10 25 60  # + ~10 min
 """

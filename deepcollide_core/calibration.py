@@ -10,10 +10,10 @@ bound for every OR-term (each arm against the obstacles, each pair of arms) with
 positives to certify on its own reaches `TERM_TPR_TARGET` (or the target, if lower); terms too
 rare to certify are reported as such. A term's own bound rests on far fewer positives than the
 overall one, so certifying each term at the overall target would lower the threshold much
-more than the term's TPR needs. A rare term's positives among
-top-up rows (`labeling.term_top_up`, fresh uniform rows labelled after the split) join its own
-certification, not the overall one. A target no threshold can certify
-stores `threshold: None` and the number of calibration labels that would certify it
+more than the term's TPR needs. A rare term's positives among top-up rows
+(`labeling.term_top_up`, fresh uniform rows labelled after the split) join its own
+certification, not the overall one. A target no threshold can certify stores
+`threshold: None` and the number of calibration labels that would certify it
 (`labels_to_certify`), which is what the predictor's refusal says.
 
 The verify band [lower, upper] around the decision threshold is chosen the same way: the
