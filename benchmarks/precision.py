@@ -11,12 +11,12 @@ rows), never on the test split. Rows, mean ± std over the seeds:
   strongest geometric alternative; at margin 0 it misses no collision.
 
 Columns: accuracy / TPR / TNR at P = 0.5, TNR at the operating point certified for TPR 99.5 %
-(with its test TPR), the smallest per-term TPR there (each arm against the obstacles, each
-pair of arms) on the test split and on `TERM_TEST_ROWS` more fresh test-stream rows (the split
-holds too few positives of the rare arm-pair terms to tell 99 % from 94 %), µs per
-configuration at batch 5 000 (served path, FK included, re-measured for all models back to back
-after training), train seconds with the label count, PyBullet µs per configuration on the same
-test rows in the same run.
+(with its TPR on the test split and on `TERM_TEST_ROWS` more fresh test-stream rows), the
+smallest per-term TPR there (each arm against the obstacles, each pair of arms) on the test
+split and on those rows (the split holds too few positives of the rare arm-pair terms to tell
+99 % from 94 %), µs per configuration at batch 5 000 (served path, FK included, re-measured
+for all models back to back after training), train seconds with the label count, PyBullet µs
+per configuration on the same test rows in the same run.
 
 `--obstacles 10 25 60` adds the scaling study (seed 0): a 30k-label links model per obstacle
 count, the spheres checker and PyBullet, µs per configuration at batch 5 000 and 20, plotted
@@ -49,6 +49,7 @@ from deepcollide_core.evaluation import predict_proba, time_inference
 from deepcollide_core.fastpath import serving_module
 from deepcollide_core.labeling import Labeler, Rows, label_options
 from deepcollide_core.models import import_model
+from deepcollide_core.models.links import with_term_margins
 from deepcollide_core.pipeline import PYBULLET_TIMING_ROWS, label_request, run_training
 from deepcollide_core.registry import Registry
 from deepcollide_core.simulation import CollisionWorld
@@ -56,6 +57,7 @@ from deepcollide_core.spec import TrainingRequest
 
 FIGURES = Path(__file__).resolve().parents[1] / "docs" / "figures"
 SAFETY = 0.995
+SAFETY_PATH = "at a safety level"
 TERM_TEST_ROWS = 100_000
 """Fresh uniform test-stream rows, after the test split's own, that every OR-term's TPR is also
 measured on (the rare arm-pair terms have a few hundred positives there)."""
@@ -91,25 +93,29 @@ def term_test_positives(registry: Registry, model_id: str) -> Dataset:
     return rows.rows(rows.y == 1)
 
 
-def term_tprs(registry: Registry, model_id: str, positives: Dataset) -> dict[str, Any]:
-    """Each OR-term's TPR, and its positives, on `positives` at the certified 99.5 % threshold."""
+def more_rows_tprs(
+    registry: Registry, model_id: str, positives: Dataset
+) -> tuple[float | None, dict[str, Any]]:
+    """The TPR at the certified 99.5 % threshold on `positives`, overall and per OR-term
+    (with the term's positives)."""
     threshold = operating_point(registry.get_manifest(model_id).evaluation.model_dump())[
         "threshold"
     ]
     if threshold is None:
-        return {}
+        return None, {}
     tensors, manifest = registry.load_model(model_id)
     prob = predict_proba(import_model(tensors, manifest.architecture), positives.q, device="cpu")
     caught = prob >= threshold
-    return {
+    terms = {
         name: {"positives": int(column.sum()), "tpr": float(caught[column == 1].mean())}
         for name, column in zip(positives.term_names, positives.terms.T, strict=True)
         if column.any()
     }
+    return float(caught.mean()), terms
 
 
 def figures(
-    evaluation: dict[str, Any], labels: int, more_terms: dict[str, Any]
+    evaluation: dict[str, Any], labels: int, more_tpr: float | None, more_terms: dict[str, Any]
 ) -> dict[str, float | None]:
     point = operating_point(evaluation)
     test = point.get("test") or {}
@@ -120,6 +126,7 @@ def figures(
         "tnr": evaluation["tnr"],
         "tnr_at_safety": test.get("tnr"),
         "tpr_at_safety": test.get("tpr"),
+        "tpr_at_safety_more_rows": more_tpr,
         "min_term_tpr_at_safety": min(terms) if terms else None,
         "min_term_tpr_more_rows": min((t["tpr"] for t in more_terms.values()), default=None),
         "fewest_term_positives_more_rows": min(
@@ -142,7 +149,8 @@ def retime(
     registry: Registry, trained: dict[str, list[str]], batches: tuple[int, ...] = (5_000,)
 ) -> dict[str, list[dict[int, float]]]:
     """Every model's served µs/config per batch size, measured back to back now on its test
-    rows, and PyBullet's on the same rows (key "pybullet")."""
+    rows, as it answers by default and at a safety level (key "<name> `SAFETY_PATH`": a links
+    model less its term margins), and PyBullet's on the same rows (key "pybullet")."""
     timings: dict[str, list[dict[int, float]]] = {"pybullet": []}
     first = next(iter(trained.values()))
     for index, model_id in enumerate(first):
@@ -171,18 +179,26 @@ def retime(
                 if stored.evaluation.serving_dtype
                 else "float32"
             )
-            served = serving_module(import_model(tensors, stored.architecture), dtype)
-            timings.setdefault(name, []).append(
-                {b: seconds_per_config(served, test.q, b) * 1e6 for b in batches}
-            )
+            model = import_model(tensors, stored.architecture)
+            plain = {
+                b: seconds_per_config(serving_module(model, dtype), test.q, b) * 1e6
+                for b in batches
+            }
+            at_safety = plain
+            if with_term_margins(model) is not model:
+                served = serving_module(model, dtype, margins=True)
+                at_safety = {b: seconds_per_config(served, test.q, b) * 1e6 for b in batches}
+            timings.setdefault(name, []).append(plain)
+            timings.setdefault(f"{name} {SAFETY_PATH}", []).append(at_safety)
     return timings
 
 
 def table(rows: dict[str, list[dict[str, float | None]]]) -> str:
     header = (
-        "| model | labels | accuracy % | TPR % | TNR % | TNR % at certified TPR 99.5 % (test TPR) "
+        "| model | labels | accuracy % | TPR % | TNR % "
+        "| TNR % at certified TPR 99.5 % (test TPR / on +100k test rows) "
         "| min per-term TPR % there (test split / +100k test rows, fewest positives) "
-        "| µs/config, batch 5 000 | train s | PyBullet µs/config |\n"
+        "| µs/config, batch 5 000 (at a safety level) | train s | PyBullet µs/config |\n"
         "|---|---|---|---|---|---|---|---|---|---|"
     )
     lines = [header]
@@ -196,10 +212,12 @@ def table(rows: dict[str, list[dict[str, float | None]]]) -> str:
         lines.append(
             f"| {name} | {labels:,.0f} | {col('accuracy')} | {col('tpr', digits=1)} "
             f"| {col('tnr', digits=1)} | {col('tnr_at_safety', digits=1)} "
-            f"({col('tpr_at_safety', digits=2)}) | {col('min_term_tpr_at_safety', digits=1)} "
+            f"({col('tpr_at_safety', digits=2)} / {col('tpr_at_safety_more_rows', digits=2)}) "
+            f"| {col('min_term_tpr_at_safety', digits=1)} "
             f"/ {col('min_term_tpr_more_rows', digits=1)} "
             f"({col('fewest_term_positives_more_rows', 1.0, 0)}) "
-            f"| {col('us_served', 1.0, 1)} | {col('train_seconds', 1.0, 0)} "
+            f"| {col('us_served', 1.0, 1)} ({col('us_at_safety', 1.0, 1)}) "
+            f"| {col('train_seconds', 1.0, 0)} "
             f"| {col('pybullet_us', 1.0, 0)} |"
         )
     return "\n".join(lines)
@@ -223,7 +241,8 @@ def scaling(registry: Registry, counts: list[int]) -> str:
     figure, axes = plt.subplots(1, 2, figsize=(10, 3.8))
     for axis, batch in zip(axes, (5_000, 20), strict=True):
         for name, series in timings.items():
-            axis.plot(counts, [t[batch] for t in series], marker="o", label=name)
+            if not name.endswith(SAFETY_PATH):
+                axis.plot(counts, [t[batch] for t in series], marker="o", label=name)
         axis.set_xlabel("obstacles (3 Kuka arms, seed 0)")
         axis.set_ylabel("µs per configuration")
         axis.set_title(f"batch {batch:,}")
@@ -278,14 +297,16 @@ def main(argv: list[str] | None = None) -> int:
     for name, ids in trained.items():
         for index, model_id in enumerate(ids):
             manifest = registry.get_manifest(model_id)
-            more_terms = term_tprs(registry, model_id, more_rows[index])
-            print(f"{name}, seed {args.seeds[index]}: per-term TPR on more rows {more_terms}")
+            more_tpr, more_terms = more_rows_tprs(registry, model_id, more_rows[index])
+            print(f"{name}, seed {args.seeds[index]}: TPR on more rows {more_tpr}, {more_terms}")
             row = figures(
                 manifest.evaluation.model_dump(),
                 manifest.sizes.train + manifest.sizes.validation,
+                more_tpr,
                 more_terms,
             )
             row["us_served"] = timings[name][index][5_000]
+            row["us_at_safety"] = timings[f"{name} {SAFETY_PATH}"][index][5_000]
             row["pybullet_us"] = timings["pybullet"][index][5_000]
             rows.setdefault(name, []).append(row)
     text = table(rows)

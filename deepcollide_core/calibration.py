@@ -253,15 +253,19 @@ def calibrate(
     names: Sequence[str],
     test: tuple[np.ndarray, np.ndarray, np.ndarray] | None,
     extra: TermRows | None = None,
+    default: tuple[np.ndarray, np.ndarray | None] | None = None,
 ) -> dict[str, Any]:
     """Everything the manifest stores: the certified operating points and verify band, from
     (probabilities, labels, per-term labels) of the calibration split and the rare terms'
-    top-up rows `extra`, with test figures."""
+    top-up rows `extra`, with test figures. `default`: the probabilities (calibration, test)
+    of the model's default answers, if the safety levels answer otherwise (term margins):
+    the verify band, around the default threshold, is certified on those."""
     prob, y, terms = calibration
     points = [
         operating_point(prob, y, terms, names, target, extra=extra) for target in SAFETY_TARGETS
     ]
-    limits = certified_band(prob, y)
+    band_prob, band_test = default if default is not None else (prob, None)
+    limits = certified_band(band_prob, y)
     band: dict[str, Any] | None = None
     if limits is not None:
         band = {
@@ -270,7 +274,7 @@ def calibrate(
             "threshold": DEFAULT_THRESHOLD,
             "target_agreement": VERIFY_TARGET_AGREEMENT,
             "confidence": CONFIDENCE,
-            "calibration": band_performance(prob, y, *limits, DEFAULT_THRESHOLD),
+            "calibration": band_performance(band_prob, y, *limits, DEFAULT_THRESHOLD),
         }
     if test is not None and len(test[1]):
         test_prob, test_y, test_terms = test
@@ -284,7 +288,11 @@ def calibrate(
                 }
         if band is not None:
             band["test"] = band_performance(
-                test_prob, test_y, band["lower"], band["upper"], DEFAULT_THRESHOLD
+                test_prob if band_test is None else band_test,
+                test_y,
+                band["lower"],
+                band["upper"],
+                DEFAULT_THRESHOLD,
             )
     return {
         "calibration_size": len(y),

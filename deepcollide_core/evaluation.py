@@ -17,7 +17,7 @@ import itertools
 import math
 import statistics
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 
@@ -33,6 +33,7 @@ __all__ = [
     "InferenceTiming",
     "confusion",
     "predict_proba",
+    "predict_rows",
     "time_inference",
     "tnr_at_tpr",
 ]
@@ -199,11 +200,23 @@ def predict_proba(
     forward pass (None: all in one); see `CollisionModel` for when the sigmoid is a
     calibrated probability and when it is only a monotone score.
     """
+    return predict_rows(model, lambda x: torch.sigmoid(model(x)), q, device, batch_size)
+
+
+def predict_rows(
+    model: nn.Module,
+    output: Callable[[torch.Tensor], torch.Tensor],
+    q: np.ndarray,
+    device: str = "cpu",
+    batch_size: int | None = PREDICT_BATCH,
+) -> np.ndarray:
+    """`output` (a function of `model`) of q (n, dof) as float32 (n, ...), as `predict_proba`
+    runs the model: eval mode, on `device`, `batch_size` rows per pass."""
     target = torch.device(device)
     step = max(len(q), 1) if batch_size is None else batch_size
     out = []
     with _on_device(model, target), torch.inference_mode():
         for start in range(0, len(q), step):
             chunk = torch.as_tensor(np.asarray(q[start : start + step]), dtype=torch.float32)
-            out.append(torch.sigmoid(model(chunk.to(target))).float().cpu().numpy())
+            out.append(output(chunk.to(target)).float().cpu().numpy())
     return np.concatenate(out) if out else np.zeros(0, dtype=np.float32)

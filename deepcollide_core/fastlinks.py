@@ -119,8 +119,13 @@ class FastLinks(nn.Module):
     base_pos: torch.Tensor
     keypoints: torch.Tensor
     types: torch.Tensor
+    env_margin: torch.Tensor
+    pair_margin: torch.Tensor
 
-    def __init__(self, model: CollisionModel, dtype: torch.dtype = torch.float32) -> None:
+    def __init__(
+        self, model: CollisionModel, dtype: torch.dtype = torch.float32, margins: bool = False
+    ) -> None:
+        """`margins`: answer with the model's term margins (`with_term_margins`)."""
         super().__init__()
         head = model.head
         if not isinstance(head, LinksHead):
@@ -140,6 +145,13 @@ class FastLinks(nn.Module):
         self.register_buffer("base_pos", layout.base_position[base_robot].clone(), persistent=False)
         self.register_buffer("keypoints", layout.type_keypoints[types].clone(), persistent=False)
         self.register_buffer("types", types.clone(), persistent=False)
+        env_margin, pair_margin = (
+            m.float() if margins else torch.zeros_like(m, dtype=torch.float32)
+            for m in head.link_margins()
+        )
+        self.register_buffer("env_margin", env_margin, persistent=False)
+        self.register_buffer("pair_margin", pair_margin, persistent=False)
+        self.margined = margins and bool(head.config.term_margins)  # else no op spent on them
         self.bounds = head.bounds
         points = 3 * self.keypoints.shape[1]
         nets = head.nets
@@ -191,7 +203,7 @@ class FastLinks(nn.Module):
         geometry = canonical_box_frame(local, layout.obstacle_is_cube.index_select(0, o))
         bias = self.box.type_rows.index_select(0, self.types.index_select(0, g))
         values = self._answer("box", self.box, geometry.flatten(1), half, bias)
-        return row, self._merge(value, ambiguous, values)
+        return row, self._less_margin(self._merge(value, ambiguous, values), found.box_link)
 
     def _balls(
         self, found: Candidates, rot: torch.Tensor, pos: torch.Tensor, links: int
@@ -211,7 +223,7 @@ class FastLinks(nn.Module):
         geometry = torch.matmul((centre - p)[:, None], r).squeeze(1)  # centre, link frame
         bias = self.ball.type_rows.index_select(0, self.types.index_select(0, g))
         values = self._answer("sphere", self.ball, geometry, radius[:, None], bias)
-        return row, self._merge(value, ambiguous, values)
+        return row, self._less_margin(self._merge(value, ambiguous, values), found.ball_link)
 
     def _links(
         self, found: Candidates, rot: torch.Tensor, pos: torch.Tensor, links: int
@@ -239,7 +251,10 @@ class FastLinks(nn.Module):
         bias = self.link.type_rows.index_select(0, type_a)
         bias = bias + self.link.type_rows_b.index_select(0, type_b)
         values = self._answer("link", self.link, geometry, geometry[:, :0], bias)
-        return row, self._merge(value, ambiguous, values)
+        merged = self._merge(value, ambiguous, values)
+        if self.margined:
+            merged = merged - self.pair_margin[found.link_a, found.link_b]
+        return row, merged
 
     @staticmethod
     def _settle(
@@ -260,6 +275,10 @@ class FastLinks(nn.Module):
         if value is None or ambiguous is None:
             return values
         return value.index_put((ambiguous,), values)
+
+    def _less_margin(self, values: torch.Tensor, links: torch.Tensor) -> torch.Tensor:
+        """Obstacle pairs' clearances less their arm's term margin."""
+        return values - self.env_margin.index_select(0, links) if self.margined else values
 
     def _answer(
         self,
@@ -300,6 +319,8 @@ class FastLinks(nn.Module):
                 values = net.layers(found.x, bias)
             else:
                 values = torch.zeros(len(found.rows))
+            if self.margined:
+                values = values - found.margin
             result = result.scatter_reduce(0, found.rows, values, "amin")
         return result.to(q.device)
 
@@ -333,6 +354,9 @@ def kernel_tables(fast: FastLinks) -> linkskernel.KernelTables:
         ball_reach2=f64(layout.ball_reach) ** 2,
         link_pairs=i64(layout.link_pairs),
         link_reach2=f64(layout.link_reach) ** 2,
+        box_margin=f64(fast.env_margin[layout.box_pairs[:, 0]]),
+        ball_margin=f64(fast.env_margin[layout.ball_pairs[:, 0]]),
+        link_margin=f64(fast.pair_margin[layout.link_pairs[:, 0], layout.link_pairs[:, 1]]),
         obstacle_position=f64(layout.obstacle_position),
         obstacle_rotation=f64(layout.obstacle_rotation),
         obstacle_half=f64(layout.obstacle_half_extents),

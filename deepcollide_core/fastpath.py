@@ -29,7 +29,7 @@ from deepcollide_core.models.composite import (
     or_logit,
 )
 from deepcollide_core.models.deepcollide import DeepCollideNet, FourierEncoding
-from deepcollide_core.models.links import LinksHead
+from deepcollide_core.models.links import LinksHead, with_term_margins
 
 __all__ = [
     "BF16_ACCURACY_TOLERANCE",
@@ -198,9 +198,14 @@ def has_fast_path(model: CollisionModel) -> bool:
     return isinstance(model.head, DeepCollideNet | CompositeHead | LinksHead)
 
 
-def serving_module(model: CollisionModel, dtype_name: str = "float32") -> nn.Module:
-    """What a predictor runs: the fast path for the learned kinds, the model itself otherwise."""
+def serving_module(
+    model: CollisionModel, dtype_name: str = "float32", margins: bool = False
+) -> nn.Module:
+    """What a predictor runs: the fast path for the learned kinds, the model itself otherwise;
+    with `margins`, as its safety levels answer (`with_term_margins`)."""
     dtype = getattr(torch, dtype_name)
+    if margins and with_term_margins(model) is not model:
+        return FastLinks(model, dtype, margins=True).eval()
     if isinstance(model.head, DeepCollideNet):
         return FastDeepCollide(model, dtype).eval()
     if isinstance(model.head, CompositeHead):

@@ -55,6 +55,9 @@ class KernelTables:
     ball_reach2: np.ndarray
     link_pairs: np.ndarray  # (Pl, 2) int64: (global link, global link)
     link_reach2: np.ndarray
+    box_margin: np.ndarray  # (Pb,) the pair's term margin (metres), subtracted from its answer
+    ball_margin: np.ndarray
+    link_margin: np.ndarray
     obstacle_position: np.ndarray  # (O, 3)
     obstacle_rotation: np.ndarray  # (O, 3, 3) obstacle → world
     obstacle_half: np.ndarray  # (O, 3)
@@ -208,6 +211,7 @@ def _sweep(
     types: np.ndarray,
     pairs: np.ndarray,
     reach2: np.ndarray,
+    margin: np.ndarray,
     kind: int,
     has_bounds: bool,
     tables: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
@@ -216,7 +220,8 @@ def _sweep(
 ) -> np.ndarray:
     """Candidates of one pair kind (0 box, 1 sphere, 2 link) among the static pairs, with
     `centres` (n, G, 3) the links' world bounding-sphere centres: settle what the mid-phase
-    can in `certain` (in place, min); return the (row, pair) of the ambiguous ones."""
+    can in `certain` (in place, min, less the pair's `margin`); return the (row, pair) of the
+    ambiguous ones."""
     n = frames.shape[0]
     positions = obstacles[0]
     found = np.empty((n * pairs.shape[0], 2), dtype=np.int64)
@@ -236,10 +241,10 @@ def _sweep(
                     frames[i, g], types[g], frame_b, tb, other, kind, tables, obstacles
                 )
                 if lb > 0.0:
-                    certain[i] = min(certain[i], lb)
+                    certain[i] = min(certain[i], lb - margin[p])
                     continue
                 if ub < 0.0:
-                    certain[i] = min(certain[i], ub)
+                    certain[i] = min(certain[i], ub - margin[p])
                     continue
             found[count, 0] = i
             found[count, 1] = p
@@ -380,6 +385,7 @@ class Ambiguous:
     x: torch.Tensor
     types: torch.Tensor  # (m,) or (m, 2) for link pairs
     rows: torch.Tensor
+    margin: torch.Tensor  # (m,) float32, the pairs' term margins (metres)
 
 
 def certain_and_ambiguous(
@@ -404,9 +410,9 @@ def certain_and_ambiguous(
     coverings = (t.outer_centres, t.outer_radii, t.inner_centres, t.inner_radii)
     obstacles = (t.obstacle_position, t.obstacle_rotation, t.obstacle_half, t.obstacle_radius)
     sweeps = {
-        "box": (t.box_pairs, t.box_reach2, 0),
-        "sphere": (t.ball_pairs, t.ball_reach2, 1),
-        "link": (t.link_pairs, t.link_reach2, 2),
+        "box": (t.box_pairs, t.box_reach2, t.box_margin, 0),
+        "sphere": (t.ball_pairs, t.ball_reach2, t.ball_margin, 1),
+        "link": (t.link_pairs, t.link_reach2, t.link_margin, 2),
     }
     found = {
         name: _sweep(
@@ -415,13 +421,14 @@ def certain_and_ambiguous(
             t.link_type,
             pairs,
             reach2,
+            margin,
             kind,
             t.has_bounds,
             coverings,
             obstacles,
             certain,
         )
-        for name, (pairs, reach2, kind) in sweeps.items()
+        for name, (pairs, reach2, margin, kind) in sweeps.items()
     }
     ambiguous: dict[str, Ambiguous] = {}
     for name, pairs_found in found.items():
@@ -444,7 +451,11 @@ def certain_and_ambiguous(
                 t.obstacle_cube,
                 box,
             )
+        margin = sweeps[name][2][pairs_found[:, 1]].astype(np.float32)
         ambiguous[name] = Ambiguous(
-            torch.from_numpy(x), torch.from_numpy(kinds), torch.from_numpy(pairs_found[:, 0].copy())
+            torch.from_numpy(x),
+            torch.from_numpy(kinds),
+            torch.from_numpy(pairs_found[:, 0].copy()),
+            torch.from_numpy(margin),
         )
     return torch.from_numpy(certain.astype(np.float32)), ambiguous

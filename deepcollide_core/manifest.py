@@ -135,6 +135,9 @@ class Evaluation(Record):
     calibration_size: int | None = None
     term_top_up_rows: int | None = None
     """Calibration rows labelled after the split for rare OR-terms (`labeling.term_top_up`)."""
+    term_margins_m: dict[str, float] | None = None
+    """A links model's clearance margin per OR-term, chosen on the calibration rows
+    (`termmargins.fit_term_margins`); terms not named have none."""
     operating_points: list[OperatingPoint] = []
     verification_band: VerificationBand | None = None
 

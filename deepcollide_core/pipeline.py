@@ -37,7 +37,7 @@ from deepcollide_core.manifest import (
     Sizes,
 )
 from deepcollide_core.models import CollisionModel, export_model
-from deepcollide_core.models.links import clearance_of_probability
+from deepcollide_core.models.links import clearance_of_probability, with_term_margins
 from deepcollide_core.predictor import resolve_device
 from deepcollide_core.progress import STAGE_SPANS, ProgressCallback, Stage
 from deepcollide_core.registry import Registry
@@ -45,6 +45,7 @@ from deepcollide_core.sampling import Split
 from deepcollide_core.scene import Scene
 from deepcollide_core.simulation import CollisionWorld
 from deepcollide_core.spec import TrainingRequest, resolve_scene
+from deepcollide_core.termmargins import fit_term_margins
 from deepcollide_core.training import fit_model
 from deepcollide_core.training.context import FitContext
 from deepcollide_core.uploads import splits
@@ -115,7 +116,7 @@ def _finite_or_none(value: float) -> float | None:
     return value if math.isfinite(value) else None
 
 
-def _scored(model: CollisionModel, data: Dataset | None) -> Scored | None:
+def _scored(model: torch.nn.Module, data: Dataset | None) -> Scored | None:
     """(probabilities, labels, per-term labels) of a split, or None for an empty one."""
     if data is None or not len(data):
         return None
@@ -136,7 +137,9 @@ def evaluate(
 
     Thresholds and the verify band are certified on `calibration` (calibration.py; without
     one nothing is certified and each point says how many labels would certify it), rare
-    terms also on their `top_up` positives; `test` is only scored.
+    terms also on their `top_up` positives; `test` is only scored. The operating points are
+    certified and scored as the safety levels answer (`with_term_margins`), the rest as the
+    model answers by default.
     """
     val_probabilities = predict_proba(model, validation.q, device="cpu")
     val_matrix = confusion(validation.y, collides(val_probabilities))
@@ -147,16 +150,26 @@ def evaluate(
         "pybullet_seconds_per_config": pybullet_seconds,
     }
     empty = np.zeros(0, dtype=np.float32), np.zeros(0, dtype=np.uint8)
-    scored_calibration = _scored(model, calibration) or (
+    at_safety = with_term_margins(model)
+    scored_calibration = _scored(at_safety, calibration) or (
         *empty,
         np.zeros((0, len(validation.term_names)), dtype=np.uint8),
     )
-    scored_test = _scored(model, test)
     extra = None
     if top_up is not None:
-        extra = predict_proba(model, top_up.rows.q, device="cpu"), top_up.joins
+        extra = predict_proba(at_safety, top_up.rows.q, device="cpu"), top_up.joins
         evaluation["term_top_up_rows"] = top_up.labelled
-    evaluation.update(calibrate(scored_calibration, validation.term_names, scored_test, extra))
+    test_at_safety = _scored(at_safety, test)
+    scored_test, default = test_at_safety, None
+    if at_safety is not model:
+        scored_test = _scored(model, test)
+        default = (
+            predict_proba(model, calibration.q, device="cpu") if calibration else empty[0],
+            None if scored_test is None else scored_test[0],
+        )
+    evaluation.update(
+        calibrate(scored_calibration, validation.term_names, test_at_safety, extra, default)
+    )
     if model.kind in CLEARANCE_LOGIT_KINDS:  # their thresholds are clearance margins: say which
         for point in evaluation["operating_points"]:
             if point["threshold"] is not None:
@@ -262,6 +275,7 @@ def run_training(
         calibration = labelled.get("calibration")
     _report(progress, "evaluating", 0.0)
     top_up = None if calibration is None else term_top_up(request, scene, calibration.terms)
+    margins = fit_term_margins(fit.model, calibration, top_up)
     evaluation = evaluate(
         fit.model,
         test,
@@ -272,6 +286,8 @@ def run_training(
         top_up=top_up,
     )
     evaluation["train_size"] = len(train)
+    if margins is not None:
+        evaluation["term_margins_m"] = margins
     _report(progress, "publishing", 0.97)
     tensors, architecture = export_model(fit.model)
     manifest = Manifest(

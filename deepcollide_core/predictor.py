@@ -25,6 +25,7 @@ from deepcollide_core.fastpath import BF16_ACCURACY_TOLERANCE, serving_module, w
 from deepcollide_core.labeling import label_options
 from deepcollide_core.manifest import Manifest, OperatingPoint, VerificationBand
 from deepcollide_core.models import CollisionModel, import_model
+from deepcollide_core.models.links import with_term_margins
 from deepcollide_core.registry import Registry
 from deepcollide_core.scene import Scene
 from deepcollide_core.segments import MAX_SEGMENT_POINTS, SegmentAnswer, interpolate, summarise
@@ -83,6 +84,9 @@ class Predictor:
             )
         self.model = model.to(device).eval()  # eager float32: gradients, clearance
         self.module = self.inference_module(model, manifest, device)
+        self.safety_module = self.module  # what the safety levels answer with: the model
+        if with_term_margins(model) is not model:  # ... less its term margins
+            self.safety_module = self.inference_module(model, manifest, device, margins=True)
 
     @classmethod
     def load(cls, registry: Registry, model_id: str, device: str = "cpu") -> Predictor:
@@ -94,10 +98,14 @@ class Predictor:
         return cls(model_id, model, manifest, resolve_device(device), scene)
 
     @staticmethod
-    def inference_module(model: CollisionModel, manifest: Manifest, device: str) -> nn.Module:
+    def inference_module(
+        model: CollisionModel, manifest: Manifest, device: str, margins: bool = False
+    ) -> nn.Module:
         """What answers queries: the model's serving path in its serving dtype, on `device`,
-        run once per warm-up bucket size. The one place a model is prepared for inference."""
-        module = serving_module(model, Predictor.serving_dtype(manifest, device)).to(device)
+        run once per warm-up bucket size; with `margins`, the safety levels' (its term
+        margins). The one place a model is prepared for inference."""
+        dtype = Predictor.serving_dtype(manifest, device)
+        module = serving_module(model, dtype, margins).to(device)
         warm_up(module, manifest.dof, device)
         return module
 
@@ -147,14 +155,16 @@ class Predictor:
             )
         return array.astype(np.float32)
 
-    def predict_proba(self, q: Any, *, validated: bool = False) -> np.ndarray:
-        """P(collision) (n,) float32 for each row of `q`, in one forward pass.
+    def predict_proba(self, q: Any, *, validated: bool = False, safety: bool = False) -> np.ndarray:
+        """P(collision) (n,) float32 for each row of `q`, in one forward pass; with `safety`,
+        as the certified safety levels answer (a links model less its term margins).
 
         `validated=True` skips `validate` for rows that went through it already (the
         service's micro-batches, stacked from requests validated one by one).
         """
         rows = np.asarray(q, dtype=np.float32) if validated else self.validate(q)
-        return predict_proba(self.module, rows, device=self.device, batch_size=None)
+        module = self.safety_module if safety else self.module
+        return predict_proba(module, rows, device=self.device, batch_size=None)
 
     def decide(
         self, q: np.ndarray, probability: np.ndarray, threshold: float, verify: bool = False
@@ -195,7 +205,8 @@ class Predictor:
         cut = threshold_for(self.operating_points, safety, threshold, f"model {self.model_id}")
         points = interpolate(array, resolution, max_points)
         q = points.q.astype(np.float32)
-        answer = self.decide(q, self.predict_proba(q, validated=True), cut, verify)
+        probability = self.predict_proba(q, validated=True, safety=safety is not None)
+        answer = self.decide(q, probability, cut, verify)
         free, first = summarise(points, answer.collision)
         return SegmentAnswer(free, first, len(q), int(answer.verified.sum()), cut)
 

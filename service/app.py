@@ -82,7 +82,8 @@ def _unbind_on_evict(batchers: BatcherPool) -> Evicted:
 
     def unbind(key: CacheKey, predictor: Predictor) -> None:
         with contextlib.suppress(RuntimeError):  # the loop has closed: the app is gone
-            loop.call_soon_threadsafe(batchers.discard, key, predictor)
+            for safety in (False, True):  # its default and its safety-level batcher
+                loop.call_soon_threadsafe(batchers.discard, (*key, safety), predictor)
 
     return unbind
 

@@ -167,7 +167,7 @@ BatcherFactory = Callable[[], MicroBatcher]
 
 
 class BatcherPool:
-    """The live batchers by key ((model id, device)), each bound to the owner whose forward
+    """The live batchers by key ((model id, device, safety)), each bound to the owner whose forward
     pass it runs (a predictor): asked for with another owner — the model was reloaded — the
     old batcher is retired and a new one bound. Use inside one event loop."""
 

@@ -56,19 +56,20 @@ class ServiceState:
     read_key_digest: bytes | None = None
     """Set when reads need a key too (`read_api_key`); the admin key also opens them."""
 
-    def batcher(self, predictor: Predictor) -> MicroBatcher:
-        """The micro-batcher bound to `predictor`: its batches run `predictor.predict_proba`."""
-        key = (predictor.model_id, predictor.device)
+    def batcher(self, predictor: Predictor, safety: bool = False) -> MicroBatcher:
+        """The micro-batcher bound to `predictor`: its batches run `predictor.predict_proba`,
+        as the safety levels answer with `safety` (requests naming one)."""
+        key = (predictor.model_id, predictor.device, safety)
         settings = self.settings
 
         def create() -> MicroBatcher:
             return MicroBatcher(
-                partial(predictor.predict_proba, validated=True),
+                partial(predictor.predict_proba, validated=True, safety=safety),
                 executor=self.executor,
                 max_batch_configurations=settings.micro_batch_max_configurations,
                 max_wait_s=settings.max_wait_ms / 1e3,
                 max_queue_requests=settings.batcher_queue_requests,
-                on_batch=partial(self.metrics.observe_batch, *key),
+                on_batch=partial(self.metrics.observe_batch, *key[:2]),
             )
 
         return self.batchers.get(key, predictor, create)

@@ -15,6 +15,11 @@ Three networks, each shared by every pair of its type (and so by identical arms)
 - link–link: each link's keypoints in the other's frame, the lower link type first.
 With sphere coverings in its config, a certified mid-phase (models/midphase.py) settles the
 pairs whose sign the coverings decide; the networks answer only the ambiguous rest.
+At its certified safety levels (`with_term_margins`) a pair's answer is lowered by its
+OR-term's clearance margin (`LinksConfig.term_margins`, set after training from the
+calibration rows, termmargins.py): a pair of arms that rarely meets and is hard to learn gets
+the margin its own certification needs, without raising the threshold, and so the false
+alarms, of every other term. The plain answer (P = 0.5, a raw threshold) has no margins.
 Every network also sees the one-hot type of the link(s) and the obstacle's size, encodes its
 coordinates with Fourier features [x, sin(2^k x), cos(2^k x)], k < `octaves`, and has two
 outputs: a collision logit (trained with BCE, an auxiliary task) and the clearance in units
@@ -24,7 +29,7 @@ of `CLEARANCE_UNIT`, which decides.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any, Literal
 
 import torch
@@ -37,6 +42,7 @@ from deepcollide_core.kinematics import SceneKinematics
 from deepcollide_core.linkpairs import KEYPOINTS, LinkShape, PairLayout
 from deepcollide_core.models.midphase import SphereBounds
 from deepcollide_core.scene import Scene
+from deepcollide_core.simulation import LabelOptions, term_names
 from deepcollide_core.spheres import SphereModel
 
 __all__ = [
@@ -51,6 +57,7 @@ __all__ = [
     "PairNet",
     "canonical_box_frame",
     "clearance_of_probability",
+    "with_term_margins",
 ]
 
 CLEARANCE_UNIT = 0.05
@@ -152,6 +159,9 @@ class LinksConfig:
     depth: int
     spheres: dict[str, dict[str, Any]] = field(default_factory=dict)
     """URDF → `SphereModel.to_dict()` of the mid-phase coverings; empty: no mid-phase."""
+    term_margins: dict[str, float] = field(default_factory=dict)
+    """OR-term name (`simulation.term_names`) → metres its pairs' clearances are lowered by;
+    a term not named has none."""
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -162,6 +172,8 @@ class LinksConfig:
             config = cls(**data)
             if set(config.trained) != set(NET_NAMES):
                 raise ValueError(f"trained must name {NET_NAMES}, got {sorted(config.trained)}")
+            if any(not math.isfinite(m) or m < 0 for m in config.term_margins.values()):
+                raise ValueError(f"term margins must be finite and >= 0: {config.term_margins}")
         except (TypeError, ValueError) as exc:
             raise IncompatibleModel(f"links config cannot be built: {exc!r}") from exc
         return config
@@ -170,11 +182,27 @@ class LinksConfig:
 class LinksHead(nn.Module):
     """Link frames (n, 12·L) from `FeatureMap("frames")` → collision logits (n,)."""
 
+    link_term: torch.Tensor
+    term_margin: torch.Tensor
+
     def __init__(self, config: LinksConfig, kinematics: SceneKinematics) -> None:
         super().__init__()
-        self.config = config
         types = [LinkShape.from_dict(t) for t in config.link_types]
         self.layout = PairLayout(Scene.model_validate(config.scene), kinematics, types)
+        robots = self.num_robots = len(kinematics.chains)
+        self.term_names = term_names(robots, LabelOptions())
+        # Term of a pair: link_term[robot(a), robot(b)] (either order), robot(b) = R for an
+        # obstacle; the diagonal (no term: links of one arm are never a pair) is unused.
+        index = {name: t for t, name in enumerate(self.term_names)}
+        table = torch.zeros(robots, robots + 1, dtype=torch.long)
+        for r in range(robots):
+            table[r, robots] = index[f"arm{r}-env"]
+            for other in range(r + 1, robots):
+                table[r, other] = table[other, r] = index[f"arm{r}-arm{other}"]
+        self.register_buffer("link_term", table, persistent=False)
+        self.register_buffer("term_margin", torch.zeros(len(self.term_names)), persistent=False)
+        self.config = config
+        self.set_term_margins(config.term_margins)
         self.in_dim = 12 * sum(len(chain.joints) for chain in kinematics.chains)
         fits = {urdf: SphereModel.from_dict(fit) for urdf, fit in config.spheres.items()}
         self.bounds = SphereBounds(types, fits) if fits else None
@@ -199,6 +227,31 @@ class LinksHead(nn.Module):
     @classmethod
     def from_config(cls, config: dict[str, Any], kinematics: SceneKinematics) -> LinksHead:
         return cls(LinksConfig.from_dict(config), kinematics)
+
+    def set_term_margins(self, term_margins: dict[str, float]) -> None:
+        """The margin (metres) each named OR-term's pairs are lowered by at the safety levels
+        (`clearance(margins=True)`); the config, and so the stored model, records them."""
+        self.config = LinksConfig.from_dict(
+            replace(self.config, term_margins=dict(term_margins)).to_dict()
+        )
+        unknown = set(term_margins) - set(self.term_names)
+        if unknown:
+            raise IncompatibleModel(f"term margins name terms the scene lacks: {sorted(unknown)}")
+        margins = [term_margins.get(name, 0.0) for name in self.term_names]
+        self.term_margin.copy_(torch.tensor(margins, dtype=self.term_margin.dtype))
+
+    def pair_terms(self, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        """The OR-term index (m,) of pairs (a, b) (`Candidates.pairs` coding)."""
+        robot = self.layout.link_robot
+        other = torch.where(b < 0, self.num_robots, robot[b.clamp(min=0)])
+        return self.link_term[robot[a], other]
+
+    def link_margins(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The serving paths' lookup tables: the margin of each global link's pairs with the
+        obstacles (G,) and of each pair of links of different arms (G, G)."""
+        robot = self.layout.link_robot
+        env = self.term_margin[self.link_term[robot, self.num_robots]]
+        return env, self.term_margin[self.link_term[robot[:, None], robot[None, :]]]
 
     def frames(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Features (n, 12·L) → every link's rotation (n, G, 3, 3) and origin (n, G, 3)."""
@@ -310,9 +363,11 @@ class LinksHead(nn.Module):
             )
         return self.nets[name](inputs.geometry, inputs.extra)[:, 1] * CLEARANCE_UNIT
 
-    def clearance(self, features: torch.Tensor) -> torch.Tensor:
-        """Predicted clearance (n,) of each configuration, metres; MAX_DISTANCE when free for
-        certain (no candidate pair)."""
+    def pair_values(
+        self, features: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(row, a, b, clearance) of every candidate pair of configurations `features`, metres,
+        before term margins: the mid-phase's where it is certain, a network's elsewhere."""
         rot, pos = self.frames(features)
         row, a, b = self.layout.candidates(rot, pos).pairs()
         lb, ub = self.pair_bounds(rot, pos, row, a, b)
@@ -323,13 +378,55 @@ class LinksHead(nn.Module):
             if len(inputs.row):
                 values = self.pair_clearance(name, inputs).to(value.dtype)
                 value = value.index_put((ambiguous[where],), values)
+        return row, a, b, value
+
+    def clearance(self, features: torch.Tensor, margins: bool = False) -> torch.Tensor:
+        """Predicted clearance (n,) of each configuration, metres, with `margins` less its
+        terms' margins; MAX_DISTANCE when free for certain (no candidate pair)."""
+        row, a, b, value = self.pair_values(features)
+        if margins:
+            value = value - self.term_margin.to(value.dtype)[self.pair_terms(a, b)]
         result = torch.full(
             (features.shape[0],), MAX_DISTANCE, dtype=features.dtype, device=features.device
         )
         return result.scatter_reduce(0, row, value.to(result.dtype), "amin")
 
+    def term_clearance(self, features: torch.Tensor) -> torch.Tensor:
+        """Predicted clearance (n, T) of each OR-term (`term_names`), before its margin;
+        MAX_DISTANCE where the term has no candidate pair."""
+        row, a, b, value = self.pair_values(features)
+        terms = len(self.term_names)
+        result = torch.full(
+            (features.shape[0] * terms,), MAX_DISTANCE, dtype=features.dtype, device=features.device
+        )
+        flat = row * terms + self.pair_terms(a, b)
+        result = result.scatter_reduce(0, flat, value.to(result.dtype), "amin")
+        return result.reshape(-1, terms)
+
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         return -self.clearance(features) / LOGIT_METRES
+
+
+class _WithTermMargins(nn.Module):
+    """A links model answering with its term margins (`with_term_margins`)."""
+
+    def __init__(self, features: nn.Module, head: LinksHead) -> None:
+        super().__init__()
+        self.features, self.head = features, head
+
+    def forward(self, q: torch.Tensor) -> torch.Tensor:
+        return -self.head.clearance(self.features(q), margins=True) / LOGIT_METRES
+
+
+def with_term_margins(model: nn.Module) -> nn.Module:
+    """What a model's safety levels are certified on and answer with: a links model with term
+    margins lowers its pairs' clearances by them; any other model is itself."""
+    head = getattr(model, "head", None)
+    if isinstance(head, LinksHead) and head.config.term_margins:
+        features = model.features
+        assert isinstance(features, nn.Module)  # a CollisionModel's FeatureMap
+        return _WithTermMargins(features, head)
+    return model
 
 
 def clearance_of_probability(probability: float) -> float:

@@ -205,7 +205,7 @@ async def predict(request: Request, state: StateDep) -> PredictResponse:
     if isinstance(options, PredictRequest) and options.return_gradient:
         loop = asyncio.get_running_loop()
         gradient = loop.run_in_executor(state.executor, predictor.logit_gradient, validated)
-    result = await state.batcher(predictor).submit(validated)
+    result = await state.batcher(predictor, options.safety is not None).submit(validated)
     if options.verify:  # PyBullet re-checks the uncertain band, off the event loop
         answer = await anyio.to_thread.run_sync(
             predictor.decide, validated, result.values, threshold, True
@@ -242,7 +242,7 @@ async def predict_segments(request: Request, state: StateDep) -> SegmentsRespons
     batch; a segment is free iff all its points are."""
     started = time.perf_counter()
     options, segments, where = await decode(request, _segments_json, _segments_npy)
-    predictor, device, threshold = await target(state, options, where)
+    predictor, device, _ = await target(state, options, where)  # refusals first
     cap = state.settings.max_segment_points
     loop = asyncio.get_running_loop()
     try:
@@ -251,7 +251,8 @@ async def predict_segments(request: Request, state: StateDep) -> SegmentsRespons
             lambda: predictor.check_segments(
                 segments,
                 options.resolution,
-                threshold=threshold,
+                threshold=options.threshold,
+                safety=options.safety,
                 verify=options.verify,
                 max_points=cap,
             ),

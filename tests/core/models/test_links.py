@@ -10,6 +10,8 @@ import pytest
 import torch
 
 from deepcollide_core.calibration import TERM_TPR_TARGET
+from deepcollide_core.clearance import MAX_DISTANCE
+from deepcollide_core.errors import IncompatibleModel
 from deepcollide_core.fastlinks import FastLinks
 from deepcollide_core.geometry.distances import point_box_distance
 from deepcollide_core.geometry.links import link_geometries
@@ -21,6 +23,7 @@ from deepcollide_core.models.links import (
     LOGIT_METRES,
     LinksHead,
     canonical_box_frame,
+    with_term_margins,
 )
 from deepcollide_core.pipeline import run_training
 from deepcollide_core.predictor import Predictor
@@ -245,3 +248,62 @@ def test_rare_terms_get_top_up_rows_and_are_certified(trained: tuple[Registry, s
                 >= extra["term_target_tpr"]
                 == min(point.target_tpr, TERM_TPR_TARGET)
             )
+
+
+def test_term_margins_lower_their_terms_pairs_on_every_path(trained: tuple[Registry, str]) -> None:
+    registry, model_id = trained
+    tensors, manifest = registry.load_model(model_id)
+    model = import_model(tensors, manifest.architecture)
+    head = model.head
+    assert isinstance(head, LinksHead)
+    q = torch.from_numpy(
+        np.random.default_rng(8).uniform(
+            manifest.joint_limits.lower, manifest.joint_limits.upper, (2000, manifest.dof)
+        )
+    ).float()
+    margins = {"arm0-arm1": 0.02, "arm1-env": 0.005}
+    head.set_term_margins(margins)
+    with torch.no_grad():
+        features = model.features(q)
+        terms = head.term_clearance(features)
+        assert head.term_names == ["arm0-env", "arm1-env", "arm0-arm1"]
+        torch.testing.assert_close(terms.min(dim=1).values, head.clearance(features))  # plain
+        lowered = torch.tensor([margins.get(name, 0.0) for name in head.term_names])
+        expected = (terms - lowered).min(dim=1).values
+        near = expected < MAX_DISTANCE - 0.02  # farther, distances are censored at the cap
+        margined = head.clearance(features, margins=True)
+        torch.testing.assert_close(margined[near], expected[near])
+        assert (expected[near] < terms.min(dim=1).values[near]).any()  # answers changed
+        at_safety = with_term_margins(model)
+        reference = at_safety(q)
+        torch.testing.assert_close(reference, -margined / LOGIT_METRES)
+        again = import_model(*export_model(model))  # the stored model keeps them
+        assert again.head.to_config()["term_margins"] == margins
+        torch.testing.assert_close(with_term_margins(again)(q), reference, rtol=0, atol=0)
+        fast = FastLinks(model, margins=True).eval()
+        plain = FastLinks(model).eval()
+        torch.testing.assert_close(fast(q), reference, atol=2e-3, rtol=1e-4)
+        torch.testing.assert_close(plain(q), model(q), atol=2e-3, rtol=1e-4)
+        for batch in (1, 3, 40):  # the compiled per-call path
+            torch.testing.assert_close(fast(q[:batch]), reference[:batch], atol=2e-3, rtol=1e-4)
+    predictor = Predictor(model_id, model, manifest, "cpu")
+    rows = q[:40].numpy()
+    np.testing.assert_allclose(
+        predictor.predict_proba(rows, safety=True),
+        torch.sigmoid(reference[:40]).numpy(),
+        atol=1e-4,
+    )
+    np.testing.assert_allclose(
+        predictor.predict_proba(rows), torch.sigmoid(model(q[:40])).detach().numpy(), atol=1e-4
+    )
+    with pytest.raises(IncompatibleModel, match="arm2-env"):
+        head.set_term_margins({"arm2-env": 0.01})
+
+
+def test_trained_model_serves_the_term_margins_it_reports(trained: tuple[Registry, str]) -> None:
+    registry, model_id = trained
+    manifest = registry.get_manifest(model_id)
+    margins = manifest.evaluation.term_margins_m
+    assert margins is not None  # chosen on the calibration split, possibly none needed
+    assert manifest.architecture["head"]["term_margins"] == margins
+    assert all(0 < m < 0.1 for m in margins.values())
