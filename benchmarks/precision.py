@@ -25,6 +25,8 @@ to docs/figures/obstacle-scaling.png.
     python benchmarks/precision.py                       # ~40 min on 2 cores
     python benchmarks/precision.py --models "deepcollide-links, default dataset"  # one row
     python benchmarks/precision.py --obstacles 10 25 60  # + ~10 min
+    python benchmarks/precision.py --hidden 128 --models "deepcollide-links, 30k labels" \
+        "deepcollide-links, 30k labels, hidden 128"     # narrower pair networks
 """
 
 from __future__ import annotations
@@ -63,11 +65,14 @@ TERM_TEST_ROWS = 100_000
 measured on (the rare arm-pair terms have a few hundred positives there)."""
 
 
-def requests(seed: int, obstacles: int = 25) -> dict[str, TrainingRequest]:
-    """The rows of the table for one scene."""
+def requests(
+    seed: int, obstacles: int = 25, hidden: tuple[int, ...] = ()
+) -> dict[str, TrainingRequest]:
+    """The rows of the table for one scene; `hidden`: also the links rows with pair networks
+    of these widths (the default is 256)."""
     scene = {"generate": {"robots": 3, "obstacles": obstacles, "seed": seed}}
     paper = {"train": 30_000, "test": 5_000, "seed": seed}
-    return {
+    rows = {
         "deepcollide-links, 30k labels": TrainingRequest.model_validate(
             {"scene": scene, "dataset": paper, "model": {"kind": "deepcollide-links"}}
         ),
@@ -76,6 +81,15 @@ def requests(seed: int, obstacles: int = 25) -> dict[str, TrainingRequest]:
             {"scene": scene, "dataset": {**paper, "train": 1_000}, "model": {"kind": "spheres"}}
         ),
     }
+    for width in hidden:
+        links = {"kind": "deepcollide-links", "params": {"hidden": width}}
+        rows[f"deepcollide-links, 30k labels, hidden {width}"] = TrainingRequest.model_validate(
+            {"scene": scene, "dataset": paper, "model": links}
+        )
+        rows[f"deepcollide-links, default dataset, hidden {width}"] = (
+            TrainingRequest.model_validate({"scene": scene, "model": links})
+        )
+    return rows
 
 
 def operating_point(evaluation: dict[str, Any]) -> dict[str, Any]:
@@ -277,11 +291,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--models", nargs="+", default=list(requests(0)), help="the rows to run (default: all)"
     )
+    parser.add_argument(
+        "--hidden",
+        type=int,
+        nargs="*",
+        default=[],
+        help="also offer links rows with pair networks this wide (name them in --models)",
+    )
     args = parser.parse_args(argv)
     registry = Registry(OUT / "registry")
     trained: dict[str, list[str]] = {}
     for seed in args.seeds:
-        for name, request in requests(seed).items():
+        for name, request in requests(seed, hidden=tuple(args.hidden)).items():
             if name not in args.models:
                 continue
             began = time.perf_counter()
