@@ -7,9 +7,11 @@ configurations, one of that pair's positives predicted 9 mm clear made every pai
 model call 9 mm of clearance a collision, and the free-space rate at the 99.5 % point fell to
 85 %. The links model scores each pair on its own, so a term can carry its own margin: a term
 whose certification needs more than the overall bound at `MARGIN_BASE_TARGET` gets the
-difference (`LinksConfig.term_margins`), on its pairs only. The model with its margins is then
-calibrated as any other (calibration.py), on the same rows, so every stored bound is the
-certified one of the model that serves.
+difference (`LinksConfig.term_margins`), on its pairs only, and only at the safety levels
+(`models.links.with_term_margins`): the default answer keeps its accuracy. The safety levels'
+answers are then calibrated as any model's (calibration.py), on the same rows, so every stored
+bound is that of the answers a safety request gets. (The 9 mm, 85 % case: seed 2 of the
+paper's scenes, README "For motion planners".)
 """
 
 from __future__ import annotations

@@ -39,7 +39,7 @@ CORE_LAYERS: list[set[str]] = [
     },
     {"models"},
     {"training"},
-    {"evaluation", "calibration"},
+    {"evaluation", "calibration", "termmargins"},
     {"linkskernel", "fastlinks", "fastpath", "predictor"},
     {"budget", "pipeline", "sweep"},
     {"cli"},
