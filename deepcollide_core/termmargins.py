@@ -56,8 +56,8 @@ def choose_term_margins(
     `rows[t]`, every term's predicted clearance (P_t, T) on term t's positives.
 
     A positive another term already catches needs nothing of its own term, so each margin is
-    chosen with the others' in place: one pass from none, then a second that only raises a
-    margin where the ones chosen after it left its term short."""
+    chosen, in term order, with those chosen before it in place and the rest at none. One pass
+    is enough: a margin chosen later only catches more, so no earlier term falls short."""
     base = certified_margin(overall, MARGIN_BASE_TARGET, confidence)
     if base is None:
         return {}
@@ -73,8 +73,6 @@ def choose_term_margins(
 
     for t in range(len(names)):
         margins[t] = needed(t)
-    for t in range(len(names)):
-        margins[t] = max(margins[t], needed(t))
     return {name: float(m) for name, m in zip(names, margins, strict=True) if m > 0}
 
 
