@@ -134,7 +134,7 @@ def test_rq_backend_submit_worker_finished(worker_redis: Redis, tmp_path: Path) 
 def test_rq_backend_follows_a_fan_out_to_its_final_job(worker_redis: Redis, tmp_path: Path) -> None:
     queue = unique_queue()
     backend = RQJobBackend(REDIS_URL, queue, policy=NO_RETRY)
-    request = tiny_request(train=1200, test=100)
+    request = tiny_request(train=1200, test=100, calibration=0)  # chunks: 2 train, 1 test
     small_chunks = {"DEEPCOLLIDE_CHUNK_SIZE": "1000"}
     try:
         job_id = backend.submit(request)
