@@ -91,7 +91,6 @@ def fit_term_margins(
 
         return predict_rows(model, output, q).reshape(len(q), len(head.term_names))
 
-    head.set_term_margins({})
     own = term_clearance(calibration.q)
     extra = term_clearance(top_up.rows.q) if top_up is not None else None
     columns = [calibration.term_names.index(name) for name in head.term_names]

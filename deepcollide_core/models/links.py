@@ -231,12 +231,12 @@ class LinksHead(nn.Module):
     def set_term_margins(self, term_margins: dict[str, float]) -> None:
         """The margin (metres) each named OR-term's pairs are lowered by at the safety levels
         (`clearance(margins=True)`); the config, and so the stored model, records them."""
-        self.config = LinksConfig.from_dict(
-            replace(self.config, term_margins=dict(term_margins)).to_dict()
-        )
         unknown = set(term_margins) - set(self.term_names)
         if unknown:
             raise IncompatibleModel(f"term margins name terms the scene lacks: {sorted(unknown)}")
+        self.config = LinksConfig.from_dict(
+            replace(self.config, term_margins=dict(term_margins)).to_dict()
+        )
         margins = [term_margins.get(name, 0.0) for name in self.term_names]
         self.term_margin.copy_(torch.tensor(margins, dtype=self.term_margin.dtype))
 

@@ -298,6 +298,7 @@ def test_term_margins_lower_their_terms_pairs_on_every_path(trained: tuple[Regis
     )
     with pytest.raises(IncompatibleModel, match="arm2-env"):
         head.set_term_margins({"arm2-env": 0.01})
+    assert head.to_config()["term_margins"] == margins  # a refused change changes nothing
 
 
 def test_trained_model_serves_the_term_margins_it_reports(trained: tuple[Registry, str]) -> None:
