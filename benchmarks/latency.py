@@ -251,7 +251,7 @@ def profile_rows(registry: Registry, model_id: str, q: np.ndarray) -> str:
         x = torch.from_numpy(q[:batch]).float()
         paths = [("torch", partial(module.clearance, x))]
         if module.tables is not None:
-            paths.append(("compiled", partial(module.small_batch_clearance, x)))
+            paths.append(("compiled", partial(module.compiled_clearance, x)))
         for name, call in paths:
             with torch.inference_mode():
                 for _ in range(10):

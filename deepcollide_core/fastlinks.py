@@ -1,22 +1,27 @@
-"""The serving path of `deepcollide-links`: few, fat tensor operations per call.
+"""The serving modules of `deepcollide-links`: the compiled CPU pass, and a torch path.
 
-At the batch sizes a planner sends (1–20 configurations) a call's cost is the number of
-tensor operations, not their size (each costs microseconds of dispatch), so this path is
-written for op count; at large batches it is written for the matrix products:
+On the CPU without gradients a call runs the compiled pass (linkskernel.py) and then the
+three networks' products on the ambiguous pairs alone. The torch path (`FastLinks.clearance`)
+serves GPUs, gradients and machines without numba; it is written for few, fat tensor
+operations:
 - link frames from `SceneKinematics.link_frames` (identical arms walked together), the bases
   joined by one concatenation and one gather;
 - one broadphase per obstacle kind against that kind's own bounds (no mask splitting later);
+- every kind of pair settled by the mid-phase before any network runs, so that no network is
+  asked about a configuration the mid-phase proved colliding;
 - every per-pair constant gathered per global link up front (keypoints, one-hot rows of the
   first layer), so a pair's first layer is one product plus one gathered bias;
 - the Fourier phases in float32, every product in `dtype` (bfloat16 on AMX CPUs and GPUs
   when the pipeline measured it as accurate: a third of the work is the first layer, so it
   must not stay in float32), only the clearance output row.
-Numerically it is `LinksHead` up to the dtype's rounding (tests/core/test_fastlinks.py).
+Numerically both are `LinksHead` up to the dtype's rounding (tests/core/models/test_links.py).
 """
 
 from __future__ import annotations
 
 import copy
+from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -33,6 +38,7 @@ from deepcollide_core.models.links import (
     LinksHead,
     PairNet,
     canonical_box_frame,
+    proven_colliding,
 )
 
 __all__ = ["SMALL_ROWS", "FastLinks", "kernel_tables"]
@@ -111,6 +117,33 @@ def _frozen_list(tensors: list[torch.Tensor], dtype: torch.dtype) -> nn.Paramete
     return nn.ParameterList(nn.Parameter(t.contiguous().to(dtype), False) for t in tensors)
 
 
+def _picked(at: torch.Tensor | None, *tensors: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """The rows `at` of each tensor (all of them for None)."""
+    return tensors if at is None else tuple(t.index_select(0, at) for t in tensors)
+
+
+@dataclass(frozen=True)
+class _Settled:
+    """One kind of candidate pair after the mid-phase: its configurations, the coverings'
+    (lb, ub) (None without coverings), its network on chosen pairs, its term margins."""
+
+    row: torch.Tensor
+    bounds: tuple[torch.Tensor, torch.Tensor] | None
+    network: Callable[[torch.Tensor | None], torch.Tensor]  # pair positions (None: all) → m
+    margin: torch.Tensor | None
+
+    def values(self, proven: torch.Tensor | None) -> torch.Tensor:
+        """Every pair's clearance: the mid-phase's where certain, or where its configuration is
+        `proven` colliding; the network's elsewhere; less the term margins."""
+        if self.bounds is None or proven is None:
+            values = self.network(None)
+        else:
+            lb, ub = self.bounds
+            ambiguous = ((lb <= 0) & (ub >= 0) & ~proven[self.row]).nonzero().flatten()
+            values = torch.where(lb > 0, lb, ub).index_put((ambiguous,), self.network(ambiguous))
+        return values if self.margin is None else values - self.margin
+
+
 class FastLinks(nn.Module):
     """q (n, dof) → collision logits (n,) of a `deepcollide-links` model."""
 
@@ -169,66 +202,78 @@ class FastLinks(nn.Module):
         return rot, pos
 
     def clearance(self, q: torch.Tensor) -> torch.Tensor:
-        """Predicted clearance (n,) in metres, as `LinksHead.clearance`."""
+        """Predicted clearance (n,) in metres, as `LinksHead.clearance`: every kind of pair
+        is settled by the mid-phase first, so that no network is asked about a configuration
+        it proved colliding (`LinksHead.pair_values`)."""
         q = q.float()
         rot, pos = self.frames(q)
         found = self.layout.candidates(rot, pos)
         links = rot.shape[1]
         rot, pos = rot.reshape(-1, 3, 3), pos.reshape(-1, 3)  # flat: configuration·G + link
+        kinds = [kind(found, rot, pos, links) for kind in (self._boxes, self._balls, self._links)]
+        proven = None
+        if self.bounds is not None:
+            rows = torch.cat([kind.row for kind in kinds])
+            upper = torch.cat([kind.bounds[1] for kind in kinds if kind.bounds is not None])
+            proven = proven_colliding(rows, upper, q.shape[0])
         result = torch.full((q.shape[0],), MAX_DISTANCE, device=q.device)
-        for kind in (self._boxes, self._balls, self._links):
-            row, value = kind(found, rot, pos, links)
-            result = result.scatter_reduce(0, row, value, "amin")
+        for kind in kinds:
+            result = result.scatter_reduce(0, kind.row, kind.values(proven), "amin")
         return result
 
     def _boxes(
         self, found: Candidates, rot: torch.Tensor, pos: torch.Tensor, links: int
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """(rows, clearances) of the link–box candidates."""
+    ) -> _Settled:
+        """The link–box candidates."""
         layout = self.layout
         row, g, o = found.box_row, found.box_link, found.box_obstacle
         flat = row * links + g
-        r, p, types = rot.index_select(0, flat), pos.index_select(0, flat), self.types[g]
+        r, p = rot.index_select(0, flat), pos.index_select(0, flat)
         centre = layout.obstacle_position.index_select(0, o)
         rotation = layout.obstacle_rotation.index_select(0, o)
         half = layout.obstacle_half_extents.index_select(0, o)
-        value, ambiguous = self._settle(
-            None if self.bounds is None else self.bounds.box(r, p, types, centre, rotation, half)
+        bounds = (
+            None
+            if self.bounds is None
+            else self.bounds.box(r, p, self.types[g], centre, rotation, half)
         )
-        if ambiguous is not None:
-            r, p, g, o = r[ambiguous], p[ambiguous], g[ambiguous], o[ambiguous]
-            centre, rotation, half = centre[ambiguous], rotation[ambiguous], half[ambiguous]
-        points = torch.matmul(self.keypoints.index_select(0, g), r.transpose(1, 2))
-        local = torch.matmul(points + (p - centre)[:, None], rotation)  # box frame
-        geometry = canonical_box_frame(local, layout.obstacle_is_cube.index_select(0, o))
-        bias = self.box.type_rows.index_select(0, self.types.index_select(0, g))
-        values = self._answer("box", self.box, geometry.flatten(1), half, bias)
-        return row, self._less_margin(self._merge(value, ambiguous, values), found.box_link)
+
+        def network(at: torch.Tensor | None) -> torch.Tensor:
+            rr, pp, gg, oo, cc, turn, hh = _picked(at, r, p, g, o, centre, rotation, half)
+            points = torch.matmul(self.keypoints.index_select(0, gg), rr.transpose(1, 2))
+            local = torch.matmul(points + (pp - cc)[:, None], turn)  # box frame
+            geometry = canonical_box_frame(local, layout.obstacle_is_cube.index_select(0, oo))
+            bias = self.box.type_rows.index_select(0, self.types.index_select(0, gg))
+            return self._answer("box", self.box, geometry.flatten(1), hh, bias)
+
+        return _Settled(row, bounds, network, self._env_margins(g))
 
     def _balls(
         self, found: Candidates, rot: torch.Tensor, pos: torch.Tensor, links: int
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """(rows, clearances) of the link–sphere candidates."""
+    ) -> _Settled:
+        """The link–sphere candidates."""
         layout = self.layout
         row, g, o = found.ball_row, found.ball_link, found.ball_obstacle
         flat = row * links + g
-        r, p, types = rot.index_select(0, flat), pos.index_select(0, flat), self.types[g]
+        r, p = rot.index_select(0, flat), pos.index_select(0, flat)
         centre = layout.obstacle_position.index_select(0, o)
         radius = layout.obstacle_radius.index_select(0, o)
-        value, ambiguous = self._settle(
-            None if self.bounds is None else self.bounds.ball(r, p, types, centre, radius)
+        bounds = (
+            None if self.bounds is None else self.bounds.ball(r, p, self.types[g], centre, radius)
         )
-        if ambiguous is not None:
-            r, p, g, centre, radius = (t[ambiguous] for t in (r, p, g, centre, radius))
-        geometry = torch.matmul((centre - p)[:, None], r).squeeze(1)  # centre, link frame
-        bias = self.ball.type_rows.index_select(0, self.types.index_select(0, g))
-        values = self._answer("sphere", self.ball, geometry, radius[:, None], bias)
-        return row, self._less_margin(self._merge(value, ambiguous, values), found.ball_link)
+
+        def network(at: torch.Tensor | None) -> torch.Tensor:
+            rr, pp, gg, cc, size = _picked(at, r, p, g, centre, radius)
+            geometry = torch.matmul((cc - pp)[:, None], rr).squeeze(1)  # centre, link frame
+            bias = self.ball.type_rows.index_select(0, self.types.index_select(0, gg))
+            return self._answer("sphere", self.ball, geometry, size[:, None], bias)
+
+        return _Settled(row, bounds, network, self._env_margins(g))
 
     def _links(
         self, found: Candidates, rot: torch.Tensor, pos: torch.Tensor, links: int
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """(rows, clearances) of the link–link candidates."""
+    ) -> _Settled:
+        """The link–link candidates."""
         row, a, b = found.link_row, found.link_a, found.link_b
         type_a, type_b = self.types.index_select(0, a), self.types.index_select(0, b)
         swap = type_a > type_b  # the lower link type first, as the net was trained
@@ -236,49 +281,27 @@ class FastLinks(nn.Module):
         type_a, type_b = torch.where(swap, type_b, type_a), torch.where(swap, type_a, type_b)
         ra, pa = rot.index_select(0, row * links + a), pos.index_select(0, row * links + a)
         rb, pb = rot.index_select(0, row * links + b), pos.index_select(0, row * links + b)
-        value, ambiguous = self._settle(
-            None if self.bounds is None else self.bounds.links(ra, pa, type_a, rb, pb, type_b)
-        )
-        if ambiguous is not None:
-            ra, pa, rb, pb, a, b, type_a, type_b = (
-                t[ambiguous] for t in (ra, pa, rb, pb, a, b, type_a, type_b)
+        bounds = None if self.bounds is None else self.bounds.links(ra, pa, type_a, rb, pb, type_b)
+
+        def network(at: torch.Tensor | None) -> torch.Tensor:
+            rot_a, pos_a, rot_b, pos_b, ga, gb, ta, tb = _picked(
+                at, ra, pa, rb, pb, a, b, type_a, type_b
             )
-        wa = torch.matmul(self.keypoints.index_select(0, a), ra.transpose(1, 2))
-        wb = torch.matmul(self.keypoints.index_select(0, b), rb.transpose(1, 2))
-        b_in_a = torch.matmul(wb + (pb - pa)[:, None], ra)  # b's keypoints in a's frame
-        a_in_b = torch.matmul(wa + (pa - pb)[:, None], rb)
-        geometry = torch.cat([b_in_a.flatten(1), a_in_b.flatten(1)], dim=1)
-        bias = self.link.type_rows.index_select(0, type_a)
-        bias = bias + self.link.type_rows_b.index_select(0, type_b)
-        values = self._answer("link", self.link, geometry, geometry[:, :0], bias)
-        merged = self._merge(value, ambiguous, values)
-        if self.margined:
-            merged = merged - self.pair_margin[found.link_a, found.link_b]
-        return row, merged
+            wa = torch.matmul(self.keypoints.index_select(0, ga), rot_a.transpose(1, 2))
+            wb = torch.matmul(self.keypoints.index_select(0, gb), rot_b.transpose(1, 2))
+            b_in_a = torch.matmul(wb + (pos_b - pos_a)[:, None], rot_a)  # b's keypoints, a's frame
+            a_in_b = torch.matmul(wa + (pos_a - pos_b)[:, None], rot_b)
+            geometry = torch.cat([b_in_a.flatten(1), a_in_b.flatten(1)], dim=1)
+            bias = self.link.type_rows.index_select(0, ta)
+            bias = bias + self.link.type_rows_b.index_select(0, tb)
+            return self._answer("link", self.link, geometry, geometry[:, :0], bias)
 
-    @staticmethod
-    def _settle(
-        bounds: tuple[torch.Tensor, torch.Tensor] | None,
-    ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
-        """The mid-phase's certain values and the positions of the ambiguous pairs; (None,
-        None) without coverings: every pair goes to the network."""
-        if bounds is None:
-            return None, None
-        lb, ub = bounds
-        return torch.where(lb > 0, lb, ub), ((lb <= 0) & (ub >= 0)).nonzero().flatten()
+        margin = self.pair_margin[found.link_a, found.link_b] if self.margined else None
+        return _Settled(row, bounds, network, margin)
 
-    @staticmethod
-    def _merge(
-        value: torch.Tensor | None, ambiguous: torch.Tensor | None, values: torch.Tensor
-    ) -> torch.Tensor:
-        """Every pair's clearance: the network's where ambiguous, the mid-phase's elsewhere."""
-        if value is None or ambiguous is None:
-            return values
-        return value.index_put((ambiguous,), values)
-
-    def _less_margin(self, values: torch.Tensor, links: torch.Tensor) -> torch.Tensor:
-        """Obstacle pairs' clearances less their arm's term margin."""
-        return values - self.env_margin.index_select(0, links) if self.margined else values
+    def _env_margins(self, links: torch.Tensor) -> torch.Tensor | None:
+        """Obstacle pairs' term margins (by their link), None without margins."""
+        return self.env_margin.index_select(0, links) if self.margined else None
 
     def _answer(
         self,
@@ -294,17 +317,18 @@ class FastLinks(nn.Module):
         return net(geometry, size, bias)
 
     def forward(self, q: torch.Tensor) -> torch.Tensor:
-        small = q.shape[0] <= linkskernel.KERNEL_MAX_BATCH and q.device.type == "cpu"
-        if small and self.tables is not None and not torch.is_grad_enabled():
-            return -self.small_batch_clearance(q) / LOGIT_METRES
+        compiled = self.tables is not None and q.device.type == "cpu"
+        if compiled and not torch.is_grad_enabled():
+            return -self.compiled_clearance(q) / LOGIT_METRES
         return -self.clearance(q) / LOGIT_METRES
 
-    def small_batch_clearance(self, q: torch.Tensor) -> torch.Tensor:
-        """`clearance` by the compiled pass (linkskernel.py): the mid-phase and the networks'
-        inputs in one call, then each network's products on its ambiguous rows."""
+    def compiled_clearance(self, q: torch.Tensor) -> torch.Tensor:
+        """`clearance` by the compiled pass (linkskernel.py), on as many threads as torch
+        uses: the mid-phase and the networks' inputs in one call, then each network's
+        products on its ambiguous rows."""
         assert self.tables is not None
         result, ambiguous = linkskernel.certain_and_ambiguous(
-            self.tables, q.detach().cpu().numpy(), MAX_DISTANCE
+            self.tables, q.detach().cpu().numpy(), MAX_DISTANCE, torch.get_num_threads()
         )
         for name, net in (("box", self.box), ("sphere", self.ball), ("link", self.link)):
             found = ambiguous[name]

@@ -1,12 +1,13 @@
-"""The small-batch path of `deepcollide-links`: one compiled pass instead of hundreds of ops.
+"""The CPU path of `deepcollide-links`: one compiled pass instead of hundreds of tensor ops.
 
-A planner asks about a handful of configurations at a time. At that size a call to the torch
-serving path (fastlinks.py) costs its ~400 tensor operations, about a millisecond, whatever
-the work. Here the same model runs as one numba-compiled pass per call — forward kinematics
-(4×4 transforms), the broadphase over the statically possible pairs, the sphere mid-phase,
-and the networks' input features for the pairs it leaves ambiguous — followed by the three
-networks' products on just those rows. The answer is `FastLinks`' to float32 rounding
-(tests/core/models/test_links.py).
+A call to the torch serving path (fastlinks.py) costs its ~400 tensor operations, about a
+millisecond at a planner's batch sizes, and at large batches its mid-phase — every candidate
+pair against both sphere coverings, as batched tensors — costs more than the networks. Here
+the same model runs as one numba-compiled pass — forward kinematics (4×4 transforms), the
+broadphase over the statically possible pairs, the sphere mid-phase, and the networks' input
+features for the pairs it leaves ambiguous in configurations it did not prove colliding —
+followed by the three networks' products on just those rows. A large batch is split across
+threads. The answer is `FastLinks`' to float32 rounding (tests/core/models/test_links.py).
 
 numba compiles on first use (cached on disk, `cache=True`); `available()` is False where it
 cannot be imported, and `FastLinks` then keeps its torch path for every batch.
@@ -15,6 +16,8 @@ cannot be imported, and `FastLinks` then keeps its torch path for every batch.
 from __future__ import annotations
 
 import math
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -26,10 +29,13 @@ try:  # an accelerator: everything works without it, only slower at small batche
 except ImportError:  # pragma: no cover - numba is a declared dependency
     njit = None  # type: ignore[assignment]
 
-__all__ = ["KERNEL_MAX_BATCH", "Ambiguous", "KernelTables", "available", "certain_and_ambiguous"]
-
-KERNEL_MAX_BATCH = 64
-"""Batches up to this size take the compiled pass; larger ones gain nothing from it."""
+__all__ = [
+    "PARALLEL_MIN_ROWS",
+    "Ambiguous",
+    "KernelTables",
+    "available",
+    "certain_and_ambiguous",
+]
 
 
 def available() -> bool:
@@ -75,7 +81,7 @@ class KernelTables:
 
 def _jit(function: Any) -> Any:
     """Compile with numba (cached on disk) when it is there; plain Python otherwise."""
-    return njit(cache=True)(function) if njit is not None else function
+    return njit(cache=True, nogil=True)(function) if njit is not None else function
 
 
 @_jit
@@ -109,31 +115,49 @@ def _frames(
     base_global: np.ndarray,
     links: int,
 ) -> np.ndarray:
-    """(n, G, 4, 4) world transforms of every link (bases included)."""
+    """(n, G, 4, 4) world transforms of every link (bases included). Written out as loops
+    into preallocated arrays: numba's `@` on a 4×4 is a BLAS call, and with a temporary per
+    joint it cost 18 µs per configuration (docs/PERFORMANCE.md)."""
     n = q.shape[0]
     out = np.zeros((n, links, 4, 4))
     moving = np.zeros((parent.shape[0], 4, 4))
+    joint = np.empty((4, 4))
     for i in range(n):
         for r in range(base.shape[0]):
             out[i, base_global[r]] = base[r]
         for j in range(parent.shape[0]):
-            h = parts[j, 0].copy()
+            s, c, t = 0.0, 0.0, 0.0
             if kind[j] == 1:
                 angle = q[i, column[j]]
-                h += math.sin(angle) * parts[j, 1] + (1.0 - math.cos(angle)) * parts[j, 2]
+                s, c = math.sin(angle), 1.0 - math.cos(angle)
             elif kind[j] == 2:
-                h += q[i, column[j]] * parts[j, 3]
+                t = q[i, column[j]]
+            for a in range(4):
+                for b in range(4):
+                    joint[a, b] = (
+                        parts[j, 0, a, b]
+                        + s * parts[j, 1, a, b]
+                        + c * parts[j, 2, a, b]
+                        + t * parts[j, 3, a, b]
+                    )
             p = parent[j]
             frame = base[-1 - p] if p < 0 else moving[p]
-            moving[j] = frame @ h
+            for a in range(4):
+                for b in range(4):
+                    moving[j, a, b] = (
+                        frame[a, 0] * joint[0, b]
+                        + frame[a, 1] * joint[1, b]
+                        + frame[a, 2] * joint[2, b]
+                        + frame[a, 3] * joint[3, b]
+                    )
             out[i, moving_global[j]] = moving[j]
     return out
 
 
 @_jit
-def _placed(frame: np.ndarray, local: np.ndarray) -> np.ndarray:
-    """Points (K, 3) of a link frame in the world: one R·p + t per row."""
-    out = np.empty((local.shape[0], 3))
+def _place(frame: np.ndarray, local: np.ndarray, out: np.ndarray) -> None:
+    """Points (K, 3) of a link frame in the world, one R·p + t per row, into `out` (no
+    allocation: this runs for every candidate pair)."""
     for k in range(local.shape[0]):
         for a in range(3):
             out[k, a] = (
@@ -142,7 +166,6 @@ def _placed(frame: np.ndarray, local: np.ndarray) -> np.ndarray:
                 + frame[a, 2] * local[k, 2]
                 + frame[a, 3]
             )
-    return out
 
 
 @_jit
@@ -176,19 +199,24 @@ def _bounds(
     kind: int,
     tables: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
     obstacles: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+    scratch: np.ndarray,
 ) -> tuple[float, float]:
     """(lb, ub) of one pair: outer and inner coverings' signed distance (models/midphase.py).
-    kind 0: link–box, 1: link–sphere (obstacle `other`), 2: link–link (frame_b, type tb)."""
+    kind 0: link–box, 1: link–sphere (obstacle `other`), 2: link–link (frame_b, type tb).
+    A pair the outer covering proves free (lb > 0) gets ub = +inf: nothing reads it then.
+    `scratch` (2, K, 3) holds the placed spheres."""
     pos, rot, half, radius = obstacles
-    result = np.empty(2)
     outer_c, outer_r, inner_c, inner_r = tables
+    lb, ub = np.inf, np.inf
     for which in range(2):
         centres = outer_c if which == 0 else inner_c
         radii = outer_r if which == 0 else inner_r
-        spheres_a = _placed(frame_a, centres[ta])
+        count = centres.shape[1]
+        spheres_a, spheres_b = scratch[0, :count], scratch[1, :count]
+        _place(frame_a, centres[ta], spheres_a)
         best = 1e9
         if kind == 2:
-            spheres_b = _placed(frame_b, centres[tb])
+            _place(frame_b, centres[tb], spheres_b)
             for k in range(spheres_a.shape[0]):
                 for m in range(spheres_b.shape[0]):
                     gap = _distance(spheres_a[k], spheres_b[m]) - radii[ta, k] - radii[tb, m]
@@ -200,8 +228,13 @@ def _bounds(
                 else:
                     gap = _distance(spheres_a[k], pos[other]) - radius[other]
                 best = min(best, gap - radii[ta, k])
-        result[which] = best
-    return result[0], result[1]
+        if which == 0:
+            lb = best
+            if lb > 0.0:
+                break
+        else:
+            ub = best
+    return lb, ub
 
 
 @_jit
@@ -217,14 +250,18 @@ def _sweep(
     tables: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
     obstacles: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
     certain: np.ndarray,
-) -> np.ndarray:
+    proven: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
     """Candidates of one pair kind (0 box, 1 sphere, 2 link) among the static pairs, with
     `centres` (n, G, 3) the links' world bounding-sphere centres: settle what the mid-phase
-    can in `certain` (in place, min, less the pair's `margin`); return the (row, pair) of the
-    ambiguous ones."""
+    can in `certain` (in place, min, less the pair's `margin`), mark in `proven` the
+    configurations with a penetrating pair; return the (row, pair) of the ambiguous ones and
+    their ub (+inf without coverings)."""
     n = frames.shape[0]
     positions = obstacles[0]
     found = np.empty((n * pairs.shape[0], 2), dtype=np.int64)
+    upper = np.empty(n * pairs.shape[0])
+    scratch = np.empty((2, max(tables[0].shape[1], tables[2].shape[1]), 3))
     count = 0
     for i in range(n):
         for p in range(pairs.shape[0]):
@@ -234,22 +271,25 @@ def _sweep(
             gap2 = (c[0] - target[0]) ** 2 + (c[1] - target[1]) ** 2 + (c[2] - target[2]) ** 2
             if gap2 >= reach2[p]:
                 continue
+            ub = np.inf
             if has_bounds:
                 tb = types[other] if kind == 2 else 0
                 frame_b = frames[i, other] if kind == 2 else frames[i, g]
                 lb, ub = _bounds(
-                    frames[i, g], types[g], frame_b, tb, other, kind, tables, obstacles
+                    frames[i, g], types[g], frame_b, tb, other, kind, tables, obstacles, scratch
                 )
                 if lb > 0.0:
                     certain[i] = min(certain[i], lb - margin[p])
                     continue
                 if ub < 0.0:
                     certain[i] = min(certain[i], ub - margin[p])
+                    proven[i] = True
                     continue
             found[count, 0] = i
             found[count, 1] = p
+            upper[count] = ub
             count += 1
-    return found[:count]
+    return found[:count], upper[:count]
 
 
 @_jit
@@ -388,12 +428,63 @@ class Ambiguous:
     margin: torch.Tensor  # (m,) float32, the pairs' term margins (metres)
 
 
+PARALLEL_MIN_ROWS = 256
+"""Configurations per thread below which a batch is not split: handing a part to a thread
+costs tens of µs, which a planner's handful of configurations never earns back."""
+
+_POOL: list[ThreadPoolExecutor] = []
+os.register_at_fork(after_in_child=_POOL.clear)  # a forked child (an RQ job) has no threads
+
+
+def _pool() -> ThreadPoolExecutor:
+    """The threads batches are split across (created on first use, one per core)."""
+    if not _POOL:
+        _POOL.append(ThreadPoolExecutor(os.cpu_count() or 1, thread_name_prefix="linkskernel"))
+    return _POOL[0]
+
+
+_Found = dict[str, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]
+"""Per network: input rows, link type(s), configurations and term margins of its pairs."""
+
+
 def certain_and_ambiguous(
-    tables: KernelTables, q: np.ndarray, max_distance: float
+    tables: KernelTables, q: np.ndarray, max_distance: float, threads: int = 1
 ) -> tuple[torch.Tensor, dict[str, Ambiguous]]:
-    """The mid-phase's clearance per configuration (n,) and each network's ambiguous pairs."""
-    t = tables
+    """The mid-phase's clearance per configuration (n,) and each network's ambiguous pairs;
+    a large batch is split across up to `threads` threads (the compiled code releases the
+    GIL)."""
     q64 = np.ascontiguousarray(q, dtype=np.float64)
+    parts = max(1, min(threads, len(q64) // PARALLEL_MIN_ROWS))
+    if parts == 1:
+        certain, found = _one_pass(tables, q64, max_distance)
+    else:
+        chunks = np.array_split(q64, parts)
+        done = list(_pool().map(lambda chunk: _one_pass(tables, chunk, max_distance), chunks))
+        offsets = np.cumsum([0] + [len(chunk) for chunk in chunks])
+        certain = np.concatenate([part[0] for part in done])
+        found = {
+            name: (
+                np.concatenate([part[1][name][0] for part in done]),
+                np.concatenate([part[1][name][1] for part in done]),
+                np.concatenate(
+                    [p[1][name][2] + at for p, at in zip(done, offsets[:-1], strict=True)]
+                ),
+                np.concatenate([part[1][name][3] for part in done]),
+            )
+            for name in done[0][1]
+        }
+    ambiguous = {
+        name: Ambiguous(*(torch.from_numpy(array) for array in arrays))
+        for name, arrays in found.items()
+    }
+    return torch.from_numpy(certain.astype(np.float32)), ambiguous
+
+
+def _one_pass(
+    tables: KernelTables, q64: np.ndarray, max_distance: float
+) -> tuple[np.ndarray, _Found]:
+    """`certain_and_ambiguous` of one part of a batch, as numpy arrays."""
+    t = tables
     frames = _frames(
         q64,
         t.parent,
@@ -406,6 +497,7 @@ def certain_and_ambiguous(
         t.link_type.shape[0],
     )
     certain = np.full(q64.shape[0], max_distance)
+    proven = np.zeros(q64.shape[0], dtype=np.bool_)
     centres = _centres(frames, t.link_centre)
     coverings = (t.outer_centres, t.outer_radii, t.inner_centres, t.inner_radii)
     obstacles = (t.obstacle_position, t.obstacle_rotation, t.obstacle_half, t.obstacle_radius)
@@ -414,7 +506,7 @@ def certain_and_ambiguous(
         "sphere": (t.ball_pairs, t.ball_reach2, t.ball_margin, 1),
         "link": (t.link_pairs, t.link_reach2, t.link_margin, 2),
     }
-    found = {
+    swept = {
         name: _sweep(
             frames,
             centres,
@@ -427,11 +519,18 @@ def certain_and_ambiguous(
             coverings,
             obstacles,
             certain,
+            proven,
         )
         for name, (pairs, reach2, margin, kind) in sweeps.items()
     }
-    ambiguous: dict[str, Ambiguous] = {}
-    for name, pairs_found in found.items():
+    found: _Found = {}
+    for name, (candidates, upper) in swept.items():
+        # A configuration proven colliding asks no network: its ambiguous pairs answer their
+        # ub, less their margin, as in models.links.LinksHead.pair_values.
+        skipped = proven[candidates[:, 0]]
+        margins = sweeps[name][2][candidates[:, 1]]
+        np.minimum.at(certain, candidates[skipped, 0], upper[skipped] - margins[skipped])
+        pairs_found = candidates[~skipped]
         if name == "link":
             x, kinds = _link_features(
                 frames, pairs_found, t.link_pairs, t.link_type, t.keypoints, t.frequencies
@@ -451,11 +550,6 @@ def certain_and_ambiguous(
                 t.obstacle_cube,
                 box,
             )
-        margin = sweeps[name][2][pairs_found[:, 1]].astype(np.float32)
-        ambiguous[name] = Ambiguous(
-            torch.from_numpy(x),
-            torch.from_numpy(kinds),
-            torch.from_numpy(pairs_found[:, 0].copy()),
-            torch.from_numpy(margin),
-        )
-    return torch.from_numpy(certain.astype(np.float32)), ambiguous
+        margin = margins[~skipped].astype(np.float32)
+        found[name] = (x, kinds, pairs_found[:, 0].copy(), margin)
+    return certain, found

@@ -57,6 +57,7 @@ __all__ = [
     "PairNet",
     "canonical_box_frame",
     "clearance_of_probability",
+    "proven_colliding",
     "with_term_margins",
 ]
 
@@ -367,12 +368,19 @@ class LinksHead(nn.Module):
         self, features: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """(row, a, b, clearance) of every candidate pair of configurations `features`, metres,
-        before term margins: the mid-phase's where it is certain, a network's elsewhere."""
+        before term margins: the mid-phase's where it is certain, a network's elsewhere.
+
+        A configuration the mid-phase proves colliding (a pair with ub < 0) asks no network:
+        its ambiguous pairs answer their upper bound ub ≥ 0, which never lowers the minimum
+        below the proof's. Its answer is still a certain collision, at every threshold whose
+        clearance margin is ≥ 0, and about nine in ten of the ambiguous pairs on the paper's
+        scenes sit in such configurations (`proven_colliding`)."""
         rot, pos = self.frames(features)
         row, a, b = self.layout.candidates(rot, pos).pairs()
         lb, ub = self.pair_bounds(rot, pos, row, a, b)
         value = torch.where(lb > 0, lb, ub)  # the mid-phase's certain answers
-        ambiguous = ((lb <= 0) & (ub >= 0)).nonzero().flatten()
+        proven = proven_colliding(row, ub, features.shape[0])
+        ambiguous = ((lb <= 0) & (ub >= 0) & ~proven[row]).nonzero().flatten()
         picked = (row[ambiguous], a[ambiguous], b[ambiguous])
         for name, (where, inputs) in self.inputs(rot, pos, *picked).items():
             if len(inputs.row):
@@ -427,6 +435,12 @@ def with_term_margins(model: nn.Module) -> nn.Module:
         assert isinstance(features, nn.Module)  # a CollisionModel's FeatureMap
         return _WithTermMargins(features, head)
     return model
+
+
+def proven_colliding(row: torch.Tensor, ub: torch.Tensor, configurations: int) -> torch.Tensor:
+    """(n,) bool: the configurations with a pair whose inner coverings penetrate (ub < 0)."""
+    proven = torch.zeros(configurations, dtype=torch.bool, device=row.device)
+    return proven.index_fill(0, row[ub < 0], True)
 
 
 def clearance_of_probability(probability: float) -> float:

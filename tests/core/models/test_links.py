@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import math
+import multiprocessing
+import os
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
+from deepcollide_core import linkskernel
 from deepcollide_core.calibration import TERM_TPR_TARGET
 from deepcollide_core.clearance import MAX_DISTANCE
 from deepcollide_core.errors import IncompatibleModel
@@ -23,6 +26,7 @@ from deepcollide_core.models.links import (
     LOGIT_METRES,
     LinksHead,
     canonical_box_frame,
+    proven_colliding,
     with_term_margins,
 )
 from deepcollide_core.pipeline import run_training
@@ -184,6 +188,7 @@ def test_model_is_the_default_kind(tmp_path: Path) -> None:
 
 def test_fast_path_answers_as_the_model(trained: tuple[Registry, str]) -> None:
     registry, model_id = trained
+    threads = torch.get_num_threads()
     tensors, manifest = registry.load_model(model_id)
     model = import_model(tensors, manifest.architecture)
     q = torch.from_numpy(
@@ -193,13 +198,91 @@ def test_fast_path_answers_as_the_model(trained: tuple[Registry, str]) -> None:
     ).float()
     with torch.no_grad():
         reference = model(q)
-        torch.testing.assert_close(FastLinks(model).eval()(q), reference, atol=2e-3, rtol=1e-4)
-        for batch in (1, 3):  # the per-call path on batches too small to hold every kind
+        fast = FastLinks(model).eval()
+        assert fast.tables is not None  # numba is there: the CPU answers by the compiled pass
+        try:
+            for count in (2, 1):  # the batch split across two threads, and whole
+                torch.set_num_threads(count)
+                torch.testing.assert_close(fast(q), reference, atol=2e-3, rtol=1e-4)
+        finally:
+            torch.set_num_threads(threads)
+        torch.testing.assert_close(  # the torch path (GPUs, gradients)
+            -fast.clearance(q) / LOGIT_METRES, reference, atol=2e-3, rtol=1e-4
+        )
+        for batch in (1, 3):  # batches too small to hold every kind of pair
+            torch.testing.assert_close(fast(q[:batch]), reference[:batch], atol=2e-3, rtol=1e-4)
             torch.testing.assert_close(
-                FastLinks(model)(q[:batch]), reference[:batch], atol=2e-3, rtol=1e-4
+                -fast.clearance(q[:batch]) / LOGIT_METRES, reference[:batch], atol=2e-3, rtol=1e-4
             )
         bf16 = FastLinks(model, torch.bfloat16)(q)
         assert float(((bf16 > 0) == (reference > 0)).float().mean()) > 0.995
+
+
+def test_configurations_proven_colliding_ask_no_network(trained: tuple[Registry, str]) -> None:
+    registry, model_id = trained
+    tensors, manifest = registry.load_model(model_id)
+    model = import_model(tensors, manifest.architecture)
+    head = model.head
+    assert isinstance(head, LinksHead)
+    q = torch.from_numpy(
+        np.random.default_rng(9).uniform(
+            manifest.joint_limits.lower, manifest.joint_limits.upper, (2000, manifest.dof)
+        )
+    ).float()
+    asked: list[int] = []
+    hooks = [
+        net.register_forward_hook(lambda _m, args, _out: asked.append(len(args[0])))
+        for net in head.nets.values()
+    ]
+    with torch.no_grad():
+        features = model.features(q)
+        rot, pos = head.frames(features)
+        row, a, b = head.layout.candidates(rot, pos).pairs()
+        lb, ub = head.pair_bounds(rot, pos, row, a, b)
+        proven = proven_colliding(row, ub, len(q))
+        ambiguous = (lb <= 0) & (ub >= 0)
+        assert proven.any() and (~proven).any() and ambiguous[proven[row]].any()
+        answer = head.clearance(features)
+        for hook in hooks:
+            hook.remove()
+        # the networks saw the ambiguous pairs of the other configurations, and only those
+        assert sum(asked) == int((ambiguous & ~proven[row]).sum())
+        settled = torch.full((len(q),), MAX_DISTANCE).scatter_reduce(
+            0, row, torch.where(lb > 0, lb, ub), "amin"
+        )
+        torch.testing.assert_close(answer[proven], settled[proven])
+        assert bool((answer[proven] < 0).all())  # still a certain collision
+        fast = FastLinks(model)
+        assert fast.tables is not None
+        _, kernel = linkskernel.certain_and_ambiguous(fast.tables, q[:60].numpy(), MAX_DISTANCE)
+        asked_rows = torch.cat([found.rows for found in kernel.values()])
+        assert len(asked_rows) and not proven[:60][asked_rows].any()
+
+
+def test_compiled_pass_splits_batches_in_a_forked_child(trained: tuple[Registry, str]) -> None:
+    """An RQ job is a forked child: the parent's kernel threads are not there, and a batch
+    split across threads must not wait for them. (Only the compiled pass runs in the child:
+    torch's own OpenMP threads are not fork-safe once the parent has used them.)"""
+    registry, model_id = trained
+    tensors, manifest = registry.load_model(model_id)
+    fast = FastLinks(import_model(tensors, manifest.architecture))
+    assert fast.tables is not None
+    tables = fast.tables
+    q = np.random.default_rng(10).uniform(
+        manifest.joint_limits.lower, manifest.joint_limits.upper, (2000, manifest.dof)
+    )
+    reference, _ = linkskernel.certain_and_ambiguous(tables, q, MAX_DISTANCE, 2)  # pool made
+
+    def child() -> None:
+        again, _ = linkskernel.certain_and_ambiguous(tables, q, MAX_DISTANCE, 2)
+        os._exit(0 if torch.equal(again, reference) else 1)
+
+    process = multiprocessing.get_context("fork").Process(target=child)
+    process.start()
+    process.join(60)
+    if process.is_alive():
+        process.kill()
+    assert process.exitcode == 0
 
 
 def test_operating_points_say_their_clearance_margin(trained: tuple[Registry, str]) -> None:
@@ -283,8 +366,11 @@ def test_term_margins_lower_their_terms_pairs_on_every_path(trained: tuple[Regis
         fast = FastLinks(model, margins=True).eval()
         plain = FastLinks(model).eval()
         torch.testing.assert_close(fast(q), reference, atol=2e-3, rtol=1e-4)
+        torch.testing.assert_close(
+            -fast.clearance(q) / LOGIT_METRES, reference, atol=2e-3, rtol=1e-4
+        )
         torch.testing.assert_close(plain(q), model(q), atol=2e-3, rtol=1e-4)
-        for batch in (1, 3, 40):  # the compiled per-call path
+        for batch in (1, 3, 40):  # small batches
             torch.testing.assert_close(fast(q[:batch]), reference[:batch], atol=2e-3, rtol=1e-4)
     predictor = Predictor(model_id, model, manifest, "cpu")
     rows = q[:40].numpy()
