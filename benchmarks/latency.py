@@ -238,7 +238,8 @@ def default_run() -> dict[str, float]:
 
 def profile_rows(registry: Registry, model_id: str, q: np.ndarray) -> str:
     """Where a small call's time goes: torch operations per call and their CPU time, for the
-    torch serving path and for the compiled small-batch pass (torch.profiler, batch 1/20)."""
+    torch serving path (GPUs, gradients) and for the compiled pass the CPU serves with
+    (torch.profiler, batch 1/20)."""
     from torch.profiler import ProfilerActivity, profile
 
     predictor = Predictor.load(registry, model_id, "cpu")

@@ -35,10 +35,12 @@ from deepcollide_core.models import CollisionModel
 from deepcollide_core.models.links import (
     CLEARANCE_UNIT,
     LOGIT_METRES,
+    PROVEN_OFFSET,
     LinksHead,
     PairNet,
     canonical_box_frame,
     proven_colliding,
+    settled_values,
 )
 
 __all__ = ["SMALL_ROWS", "FastLinks", "kernel_tables"]
@@ -133,14 +135,15 @@ class _Settled:
     margin: torch.Tensor | None
 
     def values(self, proven: torch.Tensor | None) -> torch.Tensor:
-        """Every pair's clearance: the mid-phase's where certain, or where its configuration is
-        `proven` colliding; the network's elsewhere; less the term margins."""
+        """Every pair's clearance: the mid-phase's (`settled_values`) where certain, or where
+        its configuration is `proven` colliding; the network's elsewhere; less the term
+        margins."""
         if self.bounds is None or proven is None:
             values = self.network(None)
         else:
             lb, ub = self.bounds
             ambiguous = ((lb <= 0) & (ub >= 0) & ~proven[self.row]).nonzero().flatten()
-            values = torch.where(lb > 0, lb, ub).index_put((ambiguous,), self.network(ambiguous))
+            values = settled_values(lb, ub).index_put((ambiguous,), self.network(ambiguous))
         return values if self.margin is None else values - self.margin
 
 
@@ -328,7 +331,11 @@ class FastLinks(nn.Module):
         products on its ambiguous rows."""
         assert self.tables is not None
         result, ambiguous = linkskernel.certain_and_ambiguous(
-            self.tables, q.detach().cpu().numpy(), MAX_DISTANCE, torch.get_num_threads()
+            self.tables,
+            q.detach().cpu().numpy(),
+            MAX_DISTANCE,
+            torch.get_num_threads(),
+            PROVEN_OFFSET,
         )
         for name, net in (("box", self.box), ("sphere", self.ball), ("link", self.link)):
             found = ambiguous[name]

@@ -251,12 +251,13 @@ def _sweep(
     obstacles: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
     certain: np.ndarray,
     proven: np.ndarray,
+    proven_offset: float,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Candidates of one pair kind (0 box, 1 sphere, 2 link) among the static pairs, with
     `centres` (n, G, 3) the links' world bounding-sphere centres: settle what the mid-phase
-    can in `certain` (in place, min, less the pair's `margin`), mark in `proven` the
-    configurations with a penetrating pair; return the (row, pair) of the ambiguous ones and
-    their ub (+inf without coverings)."""
+    can in `certain` (in place, min, less the pair's `margin`; a penetrating pair's ub less
+    `proven_offset` too), mark in `proven` the configurations with a penetrating pair;
+    return the (row, pair) of the ambiguous ones and their ub (+inf without coverings)."""
     n = frames.shape[0]
     positions = obstacles[0]
     found = np.empty((n * pairs.shape[0], 2), dtype=np.int64)
@@ -282,7 +283,7 @@ def _sweep(
                     certain[i] = min(certain[i], lb - margin[p])
                     continue
                 if ub < 0.0:
-                    certain[i] = min(certain[i], ub - margin[p])
+                    certain[i] = min(certain[i], ub - proven_offset - margin[p])
                     proven[i] = True
                     continue
             found[count, 0] = i
@@ -448,18 +449,25 @@ _Found = dict[str, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]
 
 
 def certain_and_ambiguous(
-    tables: KernelTables, q: np.ndarray, max_distance: float, threads: int = 1
+    tables: KernelTables,
+    q: np.ndarray,
+    max_distance: float,
+    threads: int = 1,
+    proven_offset: float = 0.0,
 ) -> tuple[torch.Tensor, dict[str, Ambiguous]]:
-    """The mid-phase's clearance per configuration (n,) and each network's ambiguous pairs;
-    a large batch is split across up to `threads` threads (the compiled code releases the
-    GIL)."""
+    """The mid-phase's clearance per configuration (n,) and each network's ambiguous pairs
+    (a pair proved penetrating answers its ub less `proven_offset`,
+    models.links.settled_values); a large batch is split across up to `threads` threads
+    (the compiled code releases the GIL)."""
     q64 = np.ascontiguousarray(q, dtype=np.float64)
     parts = max(1, min(threads, len(q64) // PARALLEL_MIN_ROWS))
     if parts == 1:
-        certain, found = _one_pass(tables, q64, max_distance)
+        certain, found = _one_pass(tables, q64, max_distance, proven_offset)
     else:
         chunks = np.array_split(q64, parts)
-        done = list(_pool().map(lambda chunk: _one_pass(tables, chunk, max_distance), chunks))
+        done = list(
+            _pool().map(lambda part: _one_pass(tables, part, max_distance, proven_offset), chunks)
+        )
         offsets = np.cumsum([0] + [len(chunk) for chunk in chunks])
         certain = np.concatenate([part[0] for part in done])
         found = {
@@ -481,7 +489,7 @@ def certain_and_ambiguous(
 
 
 def _one_pass(
-    tables: KernelTables, q64: np.ndarray, max_distance: float
+    tables: KernelTables, q64: np.ndarray, max_distance: float, proven_offset: float
 ) -> tuple[np.ndarray, _Found]:
     """`certain_and_ambiguous` of one part of a batch, as numpy arrays."""
     t = tables
@@ -520,6 +528,7 @@ def _one_pass(
             obstacles,
             certain,
             proven,
+            proven_offset,
         )
         for name, (pairs, reach2, margin, kind) in sweeps.items()
     }

@@ -49,6 +49,7 @@ __all__ = [
     "CLEARANCE_UNIT",
     "LOGIT_METRES",
     "NET_NAMES",
+    "PROVEN_OFFSET",
     "Fourier",
     "LinksConfig",
     "LinksHead",
@@ -58,6 +59,7 @@ __all__ = [
     "canonical_box_frame",
     "clearance_of_probability",
     "proven_colliding",
+    "settled_values",
     "with_term_margins",
 ]
 
@@ -371,14 +373,14 @@ class LinksHead(nn.Module):
         before term margins: the mid-phase's where it is certain, a network's elsewhere.
 
         A configuration the mid-phase proves colliding (a pair with ub < 0) asks no network:
-        its ambiguous pairs answer their upper bound ub ≥ 0, which never lowers the minimum
-        below the proof's. Its answer is still a certain collision, at every threshold whose
-        clearance margin is ≥ 0, and about nine in ten of the ambiguous pairs on the paper's
+        its ambiguous pairs answer their upper bound ub ≥ 0, and the proof's pair answers
+        below every threshold's margin (`settled_values`), so the configuration is called
+        colliding at every threshold. About nine in ten of the ambiguous pairs on the paper's
         scenes sit in such configurations (`proven_colliding`)."""
         rot, pos = self.frames(features)
         row, a, b = self.layout.candidates(rot, pos).pairs()
         lb, ub = self.pair_bounds(rot, pos, row, a, b)
-        value = torch.where(lb > 0, lb, ub)  # the mid-phase's certain answers
+        value = settled_values(lb, ub)
         proven = proven_colliding(row, ub, features.shape[0])
         ambiguous = ((lb <= 0) & (ub >= 0) & ~proven[row]).nonzero().flatten()
         picked = (row[ambiguous], a[ambiguous], b[ambiguous])
@@ -435,6 +437,19 @@ def with_term_margins(model: nn.Module) -> nn.Module:
         assert isinstance(features, nn.Module)  # a CollisionModel's FeatureMap
         return _WithTermMargins(features, head)
     return model
+
+
+PROVEN_OFFSET = MAX_DISTANCE
+"""Metres a pair proved penetrating answers below its coverings' ub: below every threshold's
+clearance margin, so a proof outranks any calibration — a certified threshold may sit at a
+negative margin (an accurate model's 99.5 % point was at −0.17 mm) — while the answer keeps
+the coverings' gradient, pointing out of the collision."""
+
+
+def settled_values(lb: torch.Tensor, ub: torch.Tensor) -> torch.Tensor:
+    """The mid-phase's answer of each pair (metres): lb where proved free, ub −
+    `PROVEN_OFFSET` where proved penetrating, ub where ambiguous (a network's where asked)."""
+    return torch.where(lb > 0, lb, torch.where(ub < 0, ub - PROVEN_OFFSET, ub))
 
 
 def proven_colliding(row: torch.Tensor, ub: torch.Tensor, configurations: int) -> torch.Tensor:

@@ -6,8 +6,9 @@ spheres lie in the hull). For a candidate pair, the outer spheres' signed distan
 the inner spheres' `ub` decide its sign for certain: lb > 0 means the pair is free (and lb is
 a lower bound on its clearance), ub < 0 means it penetrates. On the paper's scenes that
 settles about 85 % of the candidate pairs (benchmarks/precision.py); only the ambiguous rest
-— within a few millimetres of contact — reaches a network, so the networks are trained and
-evaluated on the boundary alone: fewer products, and no learned error away from the boundary.
+— within a few millimetres of contact — reaches a network, and only in a configuration with no
+pair proved penetrating (`models.links.LinksHead.pair_values`), so the networks are trained
+and evaluated on the boundary alone: fewer products, and no learned error away from it.
 """
 
 from __future__ import annotations

@@ -24,8 +24,10 @@ from deepcollide_core.models import export_model, import_model
 from deepcollide_core.models.links import (
     CLEARANCE_UNIT,
     LOGIT_METRES,
+    PROVEN_OFFSET,
     LinksHead,
     canonical_box_frame,
+    clearance_of_probability,
     proven_colliding,
     with_term_margins,
 )
@@ -248,13 +250,18 @@ def test_configurations_proven_colliding_ask_no_network(trained: tuple[Registry,
         # the networks saw the ambiguous pairs of the other configurations, and only those
         assert sum(asked) == int((ambiguous & ~proven[row]).sum())
         settled = torch.full((len(q),), MAX_DISTANCE).scatter_reduce(
-            0, row, torch.where(lb > 0, lb, ub), "amin"
+            0, row, torch.where(ub < 0, ub - PROVEN_OFFSET, MAX_DISTANCE), "amin"
         )
         torch.testing.assert_close(answer[proven], settled[proven])
-        assert bool((answer[proven] < 0).all())  # still a certain collision
+        # a certain collision at every threshold: below the margin of P = 0.999 9
+        assert bool((answer[proven] < clearance_of_probability(0.9999)).all())
+        assert bool((answer[~proven] > -PROVEN_OFFSET).all())
         fast = FastLinks(model)
         assert fast.tables is not None
-        _, kernel = linkskernel.certain_and_ambiguous(fast.tables, q[:60].numpy(), MAX_DISTANCE)
+        certain, kernel = linkskernel.certain_and_ambiguous(
+            fast.tables, q[:60].numpy(), MAX_DISTANCE, 1, PROVEN_OFFSET
+        )
+        torch.testing.assert_close(certain[proven[:60]], answer[:60][proven[:60]])
         asked_rows = torch.cat([found.rows for found in kernel.values()])
         assert len(asked_rows) and not proven[:60][asked_rows].any()
 
