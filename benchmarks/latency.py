@@ -46,6 +46,8 @@ from serving import run_cell
 from deepcollide_core.clearance import ClearanceWorld
 from deepcollide_core.fastlinks import FastLinks
 from deepcollide_core.labeling import Labeler, Rows
+from deepcollide_core.models import import_model
+from deepcollide_core.models.links import LinksHead, proven_colliding
 from deepcollide_core.pipeline import run_training
 from deepcollide_core.predictor import Predictor
 from deepcollide_core.registry import Registry
@@ -269,6 +271,42 @@ def profile_rows(registry: Registry, model_id: str, q: np.ndarray) -> str:
     return "\n".join(lines)
 
 
+def pair_rows(registry: Registry, model_id: str, q: np.ndarray) -> str:
+    """Which pairs a call's networks see: per configuration, the broadphase's candidates, the
+    mid-phase's settled ones, and the ambiguous ones with and without a configuration
+    already proved colliding (those ask no network), 5 000 uniform configurations."""
+    tensors, manifest = registry.load_model(model_id)
+    model = import_model(tensors, manifest.architecture)
+    head = model.head
+    assert isinstance(head, LinksHead)
+    with torch.inference_mode():
+        rot, pos = head.frames(model.features(torch.from_numpy(q[:5_000]).float()))
+        row, a, b = head.layout.candidates(rot, pos).pairs()
+        lb, ub = head.pair_bounds(rot, pos, row, a, b)
+    n = min(len(q), 5_000)
+    ambiguous = (lb <= 0) & (ub >= 0)
+    proven = proven_colliding(row, ub, n)[row]
+    counts = {
+        "candidate pairs": len(row),
+        "proved free (lb > 0)": int((lb > 0).sum()),
+        "proved penetrating (ub < 0)": int((ub < 0).sum()),
+        "ambiguous": int(ambiguous.sum()),
+        "ambiguous, in a configuration proved colliding (no network)": int(
+            (ambiguous & proven).sum()
+        ),
+        "ambiguous, asked of a network": int((ambiguous & ~proven).sum()),
+    }
+    lines = [
+        f"pairs per configuration ({n} uniform configurations; "
+        f"{float(proven_colliding(row, ub, n).float().mean()):.1%} of them proved colliding)",
+        "",
+        "| pairs | per configuration |",
+        "|---|---|",
+    ]
+    lines += [f"| {name} | {count / n:.2f} |" for name, count in counts.items()]
+    return "\n".join(lines)
+
+
 def python_profile_rows(registry: Registry, model_id: str, q: np.ndarray, batch: int = 20) -> str:
     """Where a planner-sized `Predictor.predict_proba` call spends its time by Python-level
     function (cProfile, 200 calls after warm-up): the compiled pass's stages, the products,
@@ -323,6 +361,7 @@ def main(argv: list[str] | None = None) -> int:
         20_000,
     )
     if args.profile:
+        print(pair_rows(registry, ids[DEFAULT_MODEL_KIND], q))
         print(profile_rows(registry, ids[DEFAULT_MODEL_KIND], q))
         for batch in (1, 20):
             print(f"\n{python_profile_rows(registry, ids[DEFAULT_MODEL_KIND], q, batch)}")
