@@ -33,6 +33,7 @@ from deepcollide_core.models.links import LinksHead, with_term_margins
 
 __all__ = [
     "BF16_ACCURACY_TOLERANCE",
+    "BF16_MIN_GAIN",
     "TIMING_BATCH",
     "WARMUP_BUCKETS",
     "FastComposite",
@@ -40,12 +41,20 @@ __all__ = [
     "FastTermGroup",
     "choose_dtype",
     "has_fast_path",
+    "pick_dtype",
     "serving_module",
     "warm_up",
 ]
 
 BF16_ACCURACY_TOLERANCE = 0.001
 """bfloat16 serves only if its test accuracy is at most 0.1 points below float32's."""
+
+BF16_MIN_GAIN = 0.1
+"""bfloat16 serves only if it measured at least this much faster: a smaller gain is within
+the timing noise of a 2-core machine. A links model's networks see too few rows at the
+timing batch to run in bfloat16 at all, so ties picked bfloat16 by chance for 4 of the 8 links
+models of one `benchmarks/precision.py` run on an AVX2 CPU, which has no bfloat16 units: there
+larger batches, whose networks do run in bfloat16, are slower (docs/PERFORMANCE.md)."""
 
 TIMING_BATCH = 5000
 WARMUP_BUCKETS = (1, 64, 1024, 16384)
@@ -244,12 +253,17 @@ def choose_dtype(model: CollisionModel, q: np.ndarray, y: np.ndarray) -> dict[st
             "accuracy": float(((logits > 0) == (y == 1)).mean()),
             "seconds_per_config": _seconds_per_config(module, tensor[:TIMING_BATCH]),
         }
-    fp32, bf16 = report["float32"], report["bfloat16"]
-    accurate = bf16["accuracy"] >= fp32["accuracy"] - BF16_ACCURACY_TOLERANCE
-    faster = bf16["seconds_per_config"] < fp32["seconds_per_config"]
-    report["dtype"] = "bfloat16" if accurate and faster else "float32"
+    report["dtype"] = pick_dtype(report["float32"], report["bfloat16"])
     report["threads"] = torch.get_num_threads()
     return report
+
+
+def pick_dtype(fp32: dict[str, float], bf16: dict[str, float]) -> str:
+    """bfloat16 when its accuracy is within `BF16_ACCURACY_TOLERANCE` and it is at least
+    `BF16_MIN_GAIN` faster, float32 otherwise (`accuracy`, `seconds_per_config` of each)."""
+    accurate = bf16["accuracy"] >= fp32["accuracy"] - BF16_ACCURACY_TOLERANCE
+    faster = bf16["seconds_per_config"] <= fp32["seconds_per_config"] * (1 - BF16_MIN_GAIN)
+    return "bfloat16" if accurate and faster else "float32"
 
 
 def warm_up(module: nn.Module, dof: int, device: str) -> None:

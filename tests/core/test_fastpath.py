@@ -4,7 +4,13 @@ import numpy as np
 import pytest
 import torch
 
-from deepcollide_core.fastpath import FastDeepCollide, choose_dtype, serving_module, warm_up
+from deepcollide_core.fastpath import (
+    FastDeepCollide,
+    choose_dtype,
+    pick_dtype,
+    serving_module,
+    warm_up,
+)
 from deepcollide_core.kinematics import SceneKinematics
 from deepcollide_core.models import CollisionModel
 from deepcollide_core.spec import DeepCollideSpec
@@ -57,3 +63,20 @@ def test_choose_dtype_reports_both_and_picks_one() -> None:
     for name in ("float32", "bfloat16"):
         assert 0 <= report[name]["accuracy"] <= 1 and report[name]["seconds_per_config"] > 0
     warm_up(serving_module(model, report["dtype"]), 7, "cpu")
+
+
+@pytest.mark.parametrize(
+    ("bf16_accuracy", "bf16_seconds", "expected"),
+    [
+        (0.99, 1.0, "float32"),  # a tie: noise, not a gain
+        (0.99, 0.95, "float32"),  # 5 % faster: within the noise
+        (0.99, 0.8, "bfloat16"),
+        (0.9885, 0.5, "float32"),  # faster but 0.15 points less accurate
+    ],
+)
+def test_bfloat16_serves_only_when_clearly_faster_and_as_accurate(
+    bf16_accuracy: float, bf16_seconds: float, expected: str
+) -> None:
+    fp32 = {"accuracy": 0.99, "seconds_per_config": 1.0}
+    bf16 = {"accuracy": bf16_accuracy, "seconds_per_config": bf16_seconds}
+    assert pick_dtype(fp32, bf16) == expected
