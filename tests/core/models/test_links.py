@@ -20,7 +20,8 @@ from deepcollide_core.geometry.distances import point_box_distance
 from deepcollide_core.geometry.links import link_geometries
 from deepcollide_core.kinematics import SceneKinematics
 from deepcollide_core.linkpairs import PairLayout, link_shapes
-from deepcollide_core.models import export_model, import_model
+from deepcollide_core.manifest import Manifest
+from deepcollide_core.models import CollisionModel, export_model, import_model
 from deepcollide_core.models.links import (
     CLEARANCE_UNIT,
     LOGIT_METRES,
@@ -105,6 +106,18 @@ def trained(tmp_path_factory: pytest.TempPathFactory) -> tuple[Registry, str]:
     )
     registry = Registry(root)
     return registry, run_training(request, registry)
+
+
+def _uniform_rows(
+    registry: Registry, model_id: str, seed: int
+) -> tuple[CollisionModel, Manifest, torch.Tensor]:
+    """A stored model, its manifest and 2 000 uniform configurations of its scene."""
+    tensors, manifest = registry.load_model(model_id)
+    model = import_model(tensors, manifest.architecture)
+    q = np.random.default_rng(seed).uniform(
+        manifest.joint_limits.lower, manifest.joint_limits.upper, (2000, manifest.dof)
+    )
+    return model, manifest, torch.from_numpy(q).float()
 
 
 def test_trained_model_beats_the_majority_rule_and_reports_its_nets(
@@ -222,15 +235,9 @@ def test_fast_path_answers_as_the_model(trained: tuple[Registry, str]) -> None:
 
 def test_configurations_proven_colliding_ask_no_network(trained: tuple[Registry, str]) -> None:
     registry, model_id = trained
-    tensors, manifest = registry.load_model(model_id)
-    model = import_model(tensors, manifest.architecture)
+    model, manifest, q = _uniform_rows(registry, model_id, seed=9)
     head = model.head
     assert isinstance(head, LinksHead)
-    q = torch.from_numpy(
-        np.random.default_rng(9).uniform(
-            manifest.joint_limits.lower, manifest.joint_limits.upper, (2000, manifest.dof)
-        )
-    ).float()
     asked: list[int] = []
     hooks = [
         net.register_forward_hook(lambda _m, args, _out: asked.append(len(args[0])))
@@ -342,15 +349,9 @@ def test_rare_terms_get_top_up_rows_and_are_certified(trained: tuple[Registry, s
 
 def test_term_margins_lower_their_terms_pairs_on_every_path(trained: tuple[Registry, str]) -> None:
     registry, model_id = trained
-    tensors, manifest = registry.load_model(model_id)
-    model = import_model(tensors, manifest.architecture)
+    model, manifest, q = _uniform_rows(registry, model_id, seed=8)
     head = model.head
     assert isinstance(head, LinksHead)
-    q = torch.from_numpy(
-        np.random.default_rng(8).uniform(
-            manifest.joint_limits.lower, manifest.joint_limits.upper, (2000, manifest.dof)
-        )
-    ).float()
     margins = {"arm0-arm1": 0.02, "arm1-env": 0.005}
     head.set_term_margins(margins)
     with torch.no_grad():
