@@ -334,8 +334,8 @@ class FastLinks(nn.Module):
             self.tables,
             q.detach().cpu().numpy(),
             MAX_DISTANCE,
-            torch.get_num_threads(),
             PROVEN_OFFSET,
+            torch.get_num_threads(),
         )
         for name, net in (("box", self.box), ("sphere", self.ball), ("link", self.link)):
             found = ambiguous[name]

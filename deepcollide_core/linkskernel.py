@@ -452,8 +452,8 @@ def certain_and_ambiguous(
     tables: KernelTables,
     q: np.ndarray,
     max_distance: float,
+    proven_offset: float,
     threads: int = 1,
-    proven_offset: float = 0.0,
 ) -> tuple[torch.Tensor, dict[str, Ambiguous]]:
     """The mid-phase's clearance per configuration (n,) and each network's ambiguous pairs
     (a pair proved penetrating answers its ub less `proven_offset`,

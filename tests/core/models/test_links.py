@@ -266,7 +266,7 @@ def test_configurations_proven_colliding_ask_no_network(trained: tuple[Registry,
         fast = FastLinks(model)
         assert fast.tables is not None
         certain, kernel = linkskernel.certain_and_ambiguous(
-            fast.tables, q[:60].numpy(), MAX_DISTANCE, 1, PROVEN_OFFSET
+            fast.tables, q[:60].numpy(), MAX_DISTANCE, PROVEN_OFFSET, 1
         )
         torch.testing.assert_close(certain[proven[:60]], answer[:60][proven[:60]])
         asked_rows = torch.cat([found.rows for found in kernel.values()])
@@ -285,10 +285,12 @@ def test_compiled_pass_splits_batches_in_a_forked_child(trained: tuple[Registry,
     q = np.random.default_rng(10).uniform(
         manifest.joint_limits.lower, manifest.joint_limits.upper, (2000, manifest.dof)
     )
-    reference, _ = linkskernel.certain_and_ambiguous(tables, q, MAX_DISTANCE, 2)  # pool made
+    reference, _ = linkskernel.certain_and_ambiguous(
+        tables, q, MAX_DISTANCE, PROVEN_OFFSET, 2
+    )  # pool made
 
     def child() -> None:
-        again, _ = linkskernel.certain_and_ambiguous(tables, q, MAX_DISTANCE, 2)
+        again, _ = linkskernel.certain_and_ambiguous(tables, q, MAX_DISTANCE, PROVEN_OFFSET, 2)
         os._exit(0 if torch.equal(again, reference) else 1)
 
     process = multiprocessing.get_context("fork").Process(target=child)
