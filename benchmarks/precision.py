@@ -111,14 +111,15 @@ def more_rows_tprs(
     registry: Registry, model_id: str, positives: Dataset
 ) -> tuple[float | None, dict[str, Any]]:
     """The TPR at the certified 99.5 % threshold on `positives`, overall and per OR-term
-    (with the term's positives)."""
+    (with the term's positives), as a safety request answers (term margins included)."""
     threshold = operating_point(registry.get_manifest(model_id).evaluation.model_dump())[
         "threshold"
     ]
     if threshold is None:
         return None, {}
     tensors, manifest = registry.load_model(model_id)
-    prob = predict_proba(import_model(tensors, manifest.architecture), positives.q, device="cpu")
+    model = with_term_margins(import_model(tensors, manifest.architecture))
+    prob = predict_proba(model, positives.q, device="cpu")
     caught = prob >= threshold
     terms = {
         name: {"positives": int(column.sum()), "tpr": float(caught[column == 1].mean())}
@@ -140,6 +141,7 @@ def figures(
         "tnr": evaluation["tnr"],
         "tnr_at_safety": test.get("tnr"),
         "tpr_at_safety": test.get("tpr"),
+        "unproven_tpr_at_safety": test.get("unproven_tpr"),
         "tpr_at_safety_more_rows": more_tpr,
         "min_term_tpr_at_safety": min(terms) if terms else None,
         "min_term_tpr_more_rows": min((t["tpr"] for t in more_terms.values()), default=None),
@@ -210,7 +212,8 @@ def retime(
 def table(rows: dict[str, list[dict[str, float | None]]]) -> str:
     header = (
         "| model | labels | accuracy % | TPR % | TNR % "
-        "| TNR % at certified TPR 99.5 % (test TPR / on +100k test rows) "
+        "| TNR % at certified TPR 99.5 % (test TPR / on unproven test positives "
+        "/ on +100k test rows) "
         "| min per-term TPR % there (test split / +100k test rows, fewest positives) "
         "| µs/config, batch 5 000 (at a safety level) | train s | PyBullet µs/config |\n"
         "|---|---|---|---|---|---|---|---|---|---|"
@@ -226,7 +229,8 @@ def table(rows: dict[str, list[dict[str, float | None]]]) -> str:
         lines.append(
             f"| {name} | {labels:,.0f} | {col('accuracy')} | {col('tpr', digits=1)} "
             f"| {col('tnr', digits=1)} | {col('tnr_at_safety', digits=1)} "
-            f"({col('tpr_at_safety', digits=2)} / {col('tpr_at_safety_more_rows', digits=2)}) "
+            f"({col('tpr_at_safety', digits=2)} / {col('unproven_tpr_at_safety', digits=2)} "
+            f"/ {col('tpr_at_safety_more_rows', digits=2)}) "
             f"| {col('min_term_tpr_at_safety', digits=1)} "
             f"/ {col('min_term_tpr_more_rows', digits=1)} "
             f"({col('fewest_term_positives_more_rows', 1.0, 0)}) "

@@ -10,11 +10,20 @@ bound for every OR-term (each arm against the obstacles, each pair of arms) with
 positives to certify on its own reaches `TERM_TPR_TARGET` (or the target, if lower); terms too
 rare to certify are reported as such. A term's own bound rests on far fewer positives than the
 overall one, so certifying each term at the overall target would lower the threshold much
-more than the term's TPR needs. A rare term's positives among top-up rows
-(`labeling.term_top_up`, fresh uniform rows labelled after the split) join its own
-certification, not the overall one. A target no threshold can certify stores
-`threshold: None` and the number of calibration labels that would certify it
-(`labels_to_certify`), which is what the predictor's refusal says.
+more than the term's TPR needs. Top-up rows (`labeling.term_top_up`, fresh uniform rows
+labelled after the split) join the certifications that were short of positives when they were
+drawn: a rare term's own, and the overall one while it has fewer than `OVERALL_POSITIVES`. A
+target no threshold can certify stores `threshold: None` and the number of calibration labels
+that would certify it (`labels_to_certify`), which is what the predictor's refusal says.
+
+Rows the model proves colliding (`proven`: a links model's inner sphere coverings penetrate,
+so every threshold calls them colliding) are left out of every certification: the bound is on
+the collisions left to the networks, which sit near contact, where a planner's queries go. On
+the paper's scenes two in three uniform configurations are proved colliding; certified among
+all positives, the 0.5 % a 99.5 % point may miss all fell among the rest, within a millimetre
+of contact, and a planner at that point returned colliding paths 7 times in 64. A bound on the
+unproven positives is also one on all of them. With two in three proved, a 20 000-row split
+holds ~650 unproven positives, hence the overall top-up.
 
 The verify band [lower, upper] around the decision threshold is chosen the same way: the
 narrowest band outside which the Clopper–Pearson upper bound on the rate of wrong answers is at
@@ -38,6 +47,7 @@ from deepcollide_core.decision import DEFAULT_THRESHOLD, collides
 
 __all__ = [
     "CONFIDENCE",
+    "OVERALL_POSITIVES",
     "SAFETY_TARGETS",
     "TERM_TPR_TARGET",
     "TermRows",
@@ -51,6 +61,7 @@ __all__ = [
     "operating_point",
     "rates",
     "term_scores",
+    "unproven_tpr",
     "upper_bound",
 ]
 
@@ -64,9 +75,15 @@ point's own target): no arm, and no pair of arms, may be missed more than 1 % of
 VERIFY_TARGET_AGREEMENT = 0.9995
 """Agreement with PyBullet the verify band is certified for."""
 
-TermRows = tuple[np.ndarray, np.ndarray]
-"""(probabilities (m,), joins (m, T) bool) of top-up rows: `joins[i, t]` says row i is a
-positive of term t that joins t's certification (`labeling.TermTopUp`)."""
+TermRows = tuple[np.ndarray, np.ndarray, np.ndarray]
+"""(probabilities (m,), joins (m, T) bool, overall (m,) bool) of top-up rows: `joins[i, t]`
+says row i is a positive of term t that joins t's certification, `overall[i]` that it joins
+the overall one (`labeling.TermTopUp`)."""
+OVERALL_POSITIVES = 5_000
+"""The positives the overall certification wants at least (topped up, `labeling.term_top_up`,
+where the split holds fewer that count): 0.999 needs 2 995 with no miss, 0.995 with 5 000
+allows 14 misses, so the stored threshold sits near the model's true quantile rather than at
+its lowest-scored positive."""
 
 
 def lower_bound(successes: int, trials: int, confidence: float = CONFIDENCE) -> float:
@@ -131,7 +148,7 @@ def term_scores(
     """Per OR-term, the probabilities of its positive rows, with those `extra` adds."""
     scores = [prob[terms[:, t] == 1] for t in range(terms.shape[1])]
     if extra is not None:
-        extra_prob, joins = extra
+        extra_prob, joins, _ = extra
         scores = [np.concatenate([own, extra_prob[joins[:, t]]]) for t, own in enumerate(scores)]
     return scores
 
@@ -159,33 +176,38 @@ def operating_point(
     target: float,
     confidence: float = CONFIDENCE,
     extra: TermRows | None = None,
+    proven: np.ndarray | None = None,
 ) -> dict[str, Any]:
     """One certified safety level on calibration rows (prob, y, per-term labels): `target`
-    overall, `TERM_TPR_TARGET` (at most `target`) for each term on its positives and those
-    `extra` adds to it."""
-    overall = certified_threshold(prob, y == 1, target, confidence)
+    overall, `TERM_TPR_TARGET` (at most `target`) for each term, each on its positives and
+    those `extra` adds to it, every bound on the positives not `proven` colliding."""
+    unproven = np.ones(len(y), bool) if proven is None else ~np.asarray(proven, dtype=bool)
+    certified = (y == 1) & unproven
+    positives = prob[certified]
+    if extra is not None:
+        positives = np.concatenate([positives, extra[0][extra[2]]])
+    overall = certified_threshold(positives, np.ones(len(positives), bool), target, confidence)
     point: dict[str, Any] = {
         "target_tpr": target,
         "confidence": confidence,
-        "positives": int((y == 1).sum()),
-        "labels_to_certify": labels_to_certify(target, float((y == 1).mean()) if len(y) else 0),
+        "positives": len(positives),
+        "proven_positives": int(((y == 1) & ~unproven).sum()),
+        "labels_to_certify": labels_to_certify(target, float(certified.mean()) if len(y) else 0),
     }
     if overall is None:
         return {**point, "threshold": None}
     candidates = [overall]
     uncertified = []
-    scores = term_scores(prob, terms, extra)
+    scores = term_scores(prob[unproven], terms[unproven], extra)
     term_target = min(target, TERM_TPR_TARGET)
-    for positives, name in zip(scores, names, strict=True):
-        term = certified_threshold(
-            positives, np.ones(len(positives), bool), term_target, confidence
-        )
+    for own, name in zip(scores, names, strict=True):
+        term = certified_threshold(own, np.ones(len(own), bool), term_target, confidence)
         if term is None:
             uncertified.append(name)
         else:
             candidates.append(term)
     threshold = min(candidates)
-    caught = int(collides(prob[y == 1], threshold).sum())
+    caught = int(collides(positives, threshold).sum())
     return {
         **point,
         "threshold": threshold,
@@ -195,9 +217,18 @@ def operating_point(
         "terms_too_rare_to_certify": uncertified,
         "calibration": {
             **rates(prob, y, threshold),
+            "unproven_tpr": caught / point["positives"],
             "terms": _term_rates(scores, names, threshold),
         },
     }
+
+
+def unproven_tpr(
+    prob: np.ndarray, y: np.ndarray, proven: np.ndarray | None, threshold: float
+) -> float | None:
+    """The TPR on the positives not `proven` colliding (what a point certifies)."""
+    positives = (y == 1) if proven is None else (y == 1) & ~np.asarray(proven, dtype=bool)
+    return float(collides(prob[positives], threshold).mean()) if positives.any() else None
 
 
 def certified_band(
@@ -254,15 +285,21 @@ def calibrate(
     test: tuple[np.ndarray, np.ndarray, np.ndarray] | None,
     extra: TermRows | None = None,
     default: tuple[np.ndarray, np.ndarray | None] | None = None,
+    proven: tuple[np.ndarray, np.ndarray | None] | None = None,
 ) -> dict[str, Any]:
     """Everything the manifest stores: the certified operating points and verify band, from
     (probabilities, labels, per-term labels) of the calibration split and the rare terms'
     top-up rows `extra`, with test figures. `default`: the probabilities (calibration, test)
     of the model's default answers, if the safety levels answer otherwise (term margins):
-    the verify band, around the default threshold, is certified on those."""
+    the verify band, around the default threshold, is certified on those. `proven`: the
+    (calibration, test) rows the model proves colliding, left out of the operating points'
+    certification (`extra` must not mark them); the band is about every answer, so it
+    keeps them."""
     prob, y, terms = calibration
+    proven_calibration, proven_test = (None, None) if proven is None else proven
     points = [
-        operating_point(prob, y, terms, names, target, extra=extra) for target in SAFETY_TARGETS
+        operating_point(prob, y, terms, names, target, extra=extra, proven=proven_calibration)
+        for target in SAFETY_TARGETS
     ]
     band_prob, band_test = default if default is not None else (prob, None)
     limits = certified_band(band_prob, y)
@@ -282,6 +319,9 @@ def calibrate(
             if point["threshold"] is not None:
                 point["test"] = {
                     **rates(test_prob, test_y, point["threshold"]),
+                    "unproven_tpr": unproven_tpr(
+                        test_prob, test_y, proven_test, point["threshold"]
+                    ),
                     "terms": _term_rates(
                         term_scores(test_prob, test_terms), names, point["threshold"]
                     ),

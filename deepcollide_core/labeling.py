@@ -266,45 +266,64 @@ def label_chunk(
 class TermTopUp:
     """Calibration-stream rows labelled after the calibration split (`term_top_up`): `rows`
     are the ones kept, `joins[i, t]` whether row i is a positive of term t that joins t's
-    certification, `labelled` how many rows were labelled in all."""
+    certification, `overall[i]` whether it joins the overall one, `labelled` how many rows
+    were labelled in all."""
 
     rows: Dataset
     joins: np.ndarray
+    overall: np.ndarray
     labelled: int
 
 
-def term_top_up(request: TrainingRequest, scene: Scene, terms: np.ndarray) -> TermTopUp | None:
+def term_top_up(
+    request: TrainingRequest,
+    scene: Scene,
+    terms: np.ndarray,
+    counts_for: Callable[[np.ndarray], np.ndarray] | None = None,
+    overall_positives: int = 0,
+) -> TermTopUp | None:
     """More calibration rows for the OR-terms with fewer than `dataset.term_positives` of the
-    positives `terms` (the calibration split's per-term labels) holds, none if every term has
-    enough or has none (a term never seen colliding is left too rare to certify).
+    positives `terms` (the calibration split's per-term labels, the rows that count for
+    certification) holds, and for the overall certification while it has fewer than
+    `overall_positives` (a positive is a row with any term); none if every one has enough or
+    has none (a term never seen colliding is left too rare to certify). `counts_for(q)`:
+    which configurations count (the model's unproven ones, calibration.py); all if None.
 
     Fresh uniform rows of the calibration stream, after the split's own, are labelled (contacts
-    only: certification needs the labels) one split-sized chunk at a time while a term is
-    short, up to `TERM_TOP_UP_FACTOR` × the split. A short term's positives in a chunk all join
-    its certification. Which chunks count for a term depends only on how many of its positives
-    came before, never on the rows themselves, so its positives stay independent draws of the
-    configurations where it collides: what its TPR is about."""
+    only: certification needs the labels) one split-sized chunk at a time while one is short,
+    up to `TERM_TOP_UP_FACTOR` × the split; `term_positives` 0 turns it off. A short one's
+    counting positives in a chunk all join its certification. Which chunks count for it depends
+    only on how many of its positives came before, never on the rows themselves, so its
+    positives stay independent draws of the configurations where it collides: what its TPR is
+    about."""
     dataset = request.dataset
     size, wanted = dataset.calibration, dataset.term_positives
     if dataset.source is not None or not size or not wanted or not len(terms):
         return None
-    counts = terms.sum(axis=0).astype(np.int64)
+    counting = np.asarray(terms, dtype=bool)
+    counts = np.concatenate([counting.sum(axis=0), [counting.any(axis=1).sum()]]).astype(np.int64)
+    wants = np.append(np.full(counting.shape[1], wanted), overall_positives)
     chunk = max(size, PARALLEL_MIN_ROWS)
     start, limit = size, size + TERM_TOP_UP_FACTOR * size
     kept: list[Dataset] = []
     joins: list[np.ndarray] = []
     with Labeler(scene, label_options(request)) as labeler:
         while start < limit:
-            short = (counts > 0) & (counts < wanted)
+            short = (counts > 0) & (counts < wants)
             if not short.any():
                 break
             part = labeler.rows(Rows.of(dataset, "calibration", start, min(start + chunk, limit)))
             start += len(part)
-            joined = (part.terms == 1) & short
+            positive: np.ndarray = part.terms == 1
+            joined = np.concatenate([positive, positive.any(axis=1, keepdims=True)], axis=1)
+            joined &= short
+            if counts_for is not None:
+                joined &= counts_for(part.q)[:, None]
             counts += joined.sum(axis=0)
-            keep = joined.any(axis=1)
+            keep = np.asarray(joined.any(axis=1))
             kept.append(part.rows(keep))
             joins.append(joined[keep])
     if not kept:
         return None
-    return TermTopUp(Dataset.concatenate(kept), np.concatenate(joins), start - size)
+    joined = np.concatenate(joins)
+    return TermTopUp(Dataset.concatenate(kept), joined[:, :-1], joined[:, -1], start - size)

@@ -21,7 +21,7 @@ import torch
 
 import deepcollide_core
 from deepcollide_core.budget import train_with_budget
-from deepcollide_core.calibration import calibrate
+from deepcollide_core.calibration import OVERALL_POSITIVES, calibrate
 from deepcollide_core.clearance import world_factory
 from deepcollide_core.dataset import Dataset
 from deepcollide_core.decision import collides
@@ -45,7 +45,7 @@ from deepcollide_core.sampling import Split
 from deepcollide_core.scene import Scene
 from deepcollide_core.simulation import CollisionWorld
 from deepcollide_core.spec import TrainingRequest, resolve_scene
-from deepcollide_core.termmargins import fit_term_margins
+from deepcollide_core.termmargins import fit_term_margins, proven_colliding_rows
 from deepcollide_core.training import fit_model
 from deepcollide_core.training.context import FitContext
 from deepcollide_core.uploads import splits
@@ -137,7 +137,8 @@ def evaluate(
 
     Thresholds and the verify band are certified on `calibration` (calibration.py; without
     one nothing is certified and each point says how many labels would certify it), rare
-    terms also on their `top_up` positives; `test` is only scored. The operating points are
+    terms also on their `top_up` positives, the thresholds on the rows the model does not
+    prove colliding; `test` is only scored. The operating points are
     certified and scored as the safety levels answer (`with_term_margins`), the rest as the
     model answers by default.
     """
@@ -157,8 +158,13 @@ def evaluate(
     )
     extra = None
     if top_up is not None:
-        extra = predict_proba(at_safety, top_up.rows.q, device="cpu"), top_up.joins
+        prob = predict_proba(at_safety, top_up.rows.q, device="cpu")
+        extra = prob, top_up.joins, top_up.overall
         evaluation["term_top_up_rows"] = top_up.labelled
+    proven = (
+        proven_colliding_rows(model, calibration.q) if calibration else np.zeros(0, dtype=bool),
+        proven_colliding_rows(model, test.q) if test else None,
+    )
     test_at_safety = _scored(at_safety, test)
     scored_test, default = test_at_safety, None
     if at_safety is not model:
@@ -168,7 +174,7 @@ def evaluate(
             None if scored_test is None else scored_test[0],
         )
     evaluation.update(
-        calibrate(scored_calibration, validation.term_names, test_at_safety, extra, default)
+        calibrate(scored_calibration, validation.term_names, test_at_safety, extra, default, proven)
     )
     if model.kind in CLEARANCE_LOGIT_KINDS:  # their thresholds are clearance margins: say which
         for point in evaluation["operating_points"]:
@@ -274,7 +280,7 @@ def run_training(
         test = labelled.get("test")
         calibration = labelled.get("calibration")
     _report(progress, "evaluating", 0.0)
-    top_up = None if calibration is None else term_top_up(request, scene, calibration.terms)
+    top_up = None if calibration is None else _top_up(request, scene, fit.model, calibration)
     margins = fit_term_margins(fit.model, calibration, top_up)
     evaluation = evaluate(
         fit.model,
@@ -315,6 +321,22 @@ def run_training(
     registry.publish_model(model_id, tensors, manifest)
     _report(progress, "done", 1.0)
     return model_id
+
+
+def _top_up(
+    request: TrainingRequest, scene: Scene, model: CollisionModel, calibration: Dataset
+) -> TermTopUp | None:
+    """The top-up rows of the rare terms and of the overall certification
+    (`labeling.term_top_up`), counting, as calibration.py certifies, only the configurations
+    the model does not prove colliding."""
+    unproven = ~proven_colliding_rows(model, calibration.q)
+    return term_top_up(
+        request,
+        scene,
+        calibration.terms & unproven[:, None],
+        lambda q: ~proven_colliding_rows(model, q),
+        OVERALL_POSITIVES,
+    )
 
 
 def _budget_progress(progress: ProgressCallback | None) -> ProgressCallback | None:

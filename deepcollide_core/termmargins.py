@@ -11,7 +11,9 @@ difference (`LinksConfig.term_margins`), on its pairs only, and only at the safe
 (`models.links.with_term_margins`): the default answer keeps its accuracy. The safety levels'
 answers are then calibrated as any model's (calibration.py), on the same rows, so every stored
 bound is that of the answers a safety request gets. (The 9 mm, 85 % case: seed 2 of the
-paper's scenes, README "For motion planners".)
+paper's scenes, README "For motion planners".) Rows the model proves colliding
+(`proven_colliding_rows`) are caught at every margin, so, as in calibration.py, margins are
+chosen on the others.
 """
 
 from __future__ import annotations
@@ -28,7 +30,13 @@ from deepcollide_core.labeling import TermTopUp
 from deepcollide_core.models import CollisionModel
 from deepcollide_core.models.links import LinksHead
 
-__all__ = ["MARGIN_BASE_TARGET", "certified_margin", "choose_term_margins", "fit_term_margins"]
+__all__ = [
+    "MARGIN_BASE_TARGET",
+    "certified_margin",
+    "choose_term_margins",
+    "fit_term_margins",
+    "proven_colliding_rows",
+]
 
 MARGIN_BASE_TARGET = 0.995
 """The overall safety level whose certified margin a term's own margin is added to: the
@@ -76,11 +84,21 @@ def choose_term_margins(
     return {name: float(m) for name, m in zip(names, margins, strict=True) if m > 0}
 
 
+def proven_colliding_rows(model: CollisionModel, q: np.ndarray) -> np.ndarray:
+    """(n,) bool: the configurations q a links model's mid-phase proves colliding (called
+    colliding at every threshold and margin); all False for a model that proves nothing."""
+    head = model.head
+    if not isinstance(head, LinksHead) or head.bounds is None:
+        return np.zeros(len(q), dtype=bool)
+    return predict_rows(model, lambda x: head.proven(model.features(x)), q).astype(bool)
+
+
 def fit_term_margins(
     model: CollisionModel, calibration: Dataset | None, top_up: TermTopUp | None
 ) -> dict[str, float] | None:
-    """Choose the term margins of a links model on the calibration split (and the rare terms'
-    top-up positives) and set them on it; None for other kinds or without a calibration split."""
+    """Choose the term margins of a links model on the calibration split (and its top-up
+    positives), leaving out the rows it proves colliding, and set them on it; None for
+    other kinds or without a calibration split."""
     head = model.head
     if not isinstance(head, LinksHead) or calibration is None or not len(calibration):
         return None
@@ -92,15 +110,17 @@ def fit_term_margins(
         return predict_rows(model, output, q).reshape(len(q), len(head.term_names))
 
     own = term_clearance(calibration.q)
-    extra = term_clearance(top_up.rows.q) if top_up is not None else None
+    unproven = ~proven_colliding_rows(model, calibration.q)
     columns = [calibration.term_names.index(name) for name in head.term_names]
-    rows = []
-    for column in columns:
-        positives = own[calibration.terms[:, column] == 1]
-        if extra is not None and top_up is not None:
-            positives = np.concatenate([positives, extra[top_up.joins[:, column]]])
-        rows.append(positives)
-    overall = own[calibration.y == 1].min(axis=1)
+    rows = [own[(calibration.terms[:, column] == 1) & unproven] for column in columns]
+    overall = own[(calibration.y == 1) & unproven].min(axis=1)
+    if top_up is not None:
+        extra = term_clearance(top_up.rows.q)
+        rows = [
+            np.concatenate([positives, extra[top_up.joins[:, column]]])
+            for positives, column in zip(rows, columns, strict=True)
+        ]
+        overall = np.concatenate([overall, extra[top_up.overall].min(axis=1)])
     margins = choose_term_margins(overall, rows, head.term_names)
     head.set_term_margins(margins)
     return margins

@@ -366,6 +366,19 @@ class LinksHead(nn.Module):
             )
         return self.nets[name](inputs.geometry, inputs.extra)[:, 1] * CLEARANCE_UNIT
 
+    def _bounded_pairs(self, features: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """(rot, pos, row, a, b, lb, ub): the link frames, every candidate pair and its
+        mid-phase bounds."""
+        rot, pos = self.frames(features)
+        row, a, b = self.layout.candidates(rot, pos).pairs()
+        return (rot, pos, row, a, b, *self.pair_bounds(rot, pos, row, a, b))
+
+    def proven(self, features: torch.Tensor) -> torch.Tensor:
+        """(n,) bool: the configurations the mid-phase proves colliding, which every threshold
+        calls colliding (`pair_values`); all False without coverings."""
+        _, _, row, _, _, _, ub = self._bounded_pairs(features)
+        return proven_colliding(row, ub, features.shape[0])
+
     def pair_values(
         self, features: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -377,9 +390,7 @@ class LinksHead(nn.Module):
         below every threshold's margin (`settled_values`), so the configuration is called
         colliding at every threshold. About nine in ten of the ambiguous pairs on the paper's
         scenes sit in such configurations (`proven_colliding`)."""
-        rot, pos = self.frames(features)
-        row, a, b = self.layout.candidates(rot, pos).pairs()
-        lb, ub = self.pair_bounds(rot, pos, row, a, b)
+        rot, pos, row, a, b, lb, ub = self._bounded_pairs(features)
         value = settled_values(lb, ub)
         proven = proven_colliding(row, ub, features.shape[0])
         ambiguous = ((lb <= 0) & (ub >= 0) & ~proven[row]).nonzero().flatten()

@@ -92,7 +92,8 @@ def test_top_up_positives_certify_a_rare_term_without_touching_the_overall_bound
     extra_prob = np.clip(rng.normal(0.75, 0.05, 700), 0, 1)
     joins = np.zeros((700, 2), dtype=bool)
     joins[:600, 1] = True  # the last 100 rows join no term: they must not count
-    point = operating_point(prob, y, terms, names, 0.99, extra=(extra_prob, joins))
+    overall = np.zeros(700, dtype=bool)  # none joins the overall bound: enough positives there
+    point = operating_point(prob, y, terms, names, 0.99, extra=(extra_prob, joins, overall))
     assert point["terms_too_rare_to_certify"] == []
     assert point["positives"] == alone["positives"]  # the overall bound is the split's own
     rare = point["calibration"]["terms"]["arm0-arm1"]
@@ -100,6 +101,28 @@ def test_top_up_positives_certify_a_rare_term_without_touching_the_overall_bound
     scores = np.concatenate([prob[:40], extra_prob[:600]])
     assert lower_bound(int((scores >= point["threshold"]).sum()), 640) >= 0.99
     assert point["threshold"] < alone["threshold"]  # the rare term's lower scores pull it down
+
+
+def test_top_up_positives_that_join_the_overall_bound_certify_it() -> None:
+    """A split whose unproven positives are too few for 0.995 (598 with no miss) certifies it
+    with top-up rows that join the overall bound; rows that join only a term do not count."""
+    rng = np.random.default_rng(8)
+    n = 20_000
+    y = (rng.random(n) < 0.6).astype(np.uint8)
+    proven = y == 1
+    proven[np.flatnonzero(y)[:300]] = False  # 300 unproven positives
+    prob = np.where(proven, 1.0, np.clip(0.3 + 0.5 * y + rng.normal(0, 0.1, n), 0, 1))
+    terms = y[:, None].copy()
+    assert operating_point(prob, y, terms, ["arm0-env"], 0.995, proven=proven)["threshold"] is None
+    extra_prob = np.clip(0.8 + rng.normal(0, 0.1, 4_000), 0, 1)
+    joins = np.zeros((4_000, 1), dtype=bool)
+    overall = np.arange(4_000) < 3_000
+    point = operating_point(
+        prob, y, terms, ["arm0-env"], 0.995, extra=(extra_prob, joins, overall), proven=proven
+    )
+    assert point["positives"] == 3_300 and point["threshold"] is not None
+    scores = np.concatenate([prob[(y == 1) & ~proven], extra_prob[:3_000]])
+    assert lower_bound(int((scores >= point["threshold"]).sum()), 3_300) >= 0.995
 
 
 def test_each_term_is_certified_for_the_term_target_not_the_overall_one() -> None:
@@ -122,6 +145,39 @@ def test_each_term_is_certified_for_the_term_target_not_the_overall_one() -> Non
     assert point["threshold"] == at_term_target
     assert point["calibration"]["terms"]["arm0-arm1"]["tpr_lower_bound"] >= TERM_TPR_TARGET
     assert operating_point(prob, y, terms, ["a", "b"], 0.9)["term_target_tpr"] == 0.9
+
+
+def test_rows_proven_colliding_are_left_out_of_the_certification() -> None:
+    """Two in three positives proved colliding (caught at every threshold), the rest near the
+    boundary: certified among all positives, the misses pile up among the unproven ones and
+    their TPR falls under the target; certified on those alone, it holds, and the band still
+    sees every row."""
+    rng = np.random.default_rng(7)
+    n = 20_000
+    y = (rng.random(n) < 0.6).astype(np.uint8)
+    proven = (y == 1) & (rng.random(n) < 0.67)
+    prob = np.where(proven, 1.0, np.clip(0.35 + 0.4 * y + rng.normal(0, 0.15, n), 0, 1))
+    terms = y[:, None].copy()
+    unproven = (y == 1) & ~proven
+    everything = operating_point(prob, y, terms, ["arm0-env"], 0.995)
+    point = operating_point(prob, y, terms, ["arm0-env"], 0.995, proven=proven)
+    assert (point["positives"], point["proven_positives"]) == (unproven.sum(), proven.sum())
+    caught = int((prob[unproven] >= point["threshold"]).sum())
+    assert lower_bound(caught, int(unproven.sum())) >= 0.995
+    assert point["calibration"]["unproven_tpr"] == caught / unproven.sum()
+    assert point["calibration"]["tpr"] == float((prob[y == 1] >= point["threshold"]).mean())
+    assert everything["threshold"] > point["threshold"]
+    caught_before = int((prob[unproven] >= everything["threshold"]).sum())
+    assert caught_before / unproven.sum() < 0.995
+    result = calibrate((prob, y, terms), ["arm0-env"], (prob, y, terms), proven=(proven, proven))
+    at = result["operating_points"][1]
+    assert at["target_tpr"] == 0.995 and at["threshold"] == point["threshold"]
+    assert at["test"]["unproven_tpr"] == caught / unproven.sum()
+    band, alone = result["verification_band"], calibrate((prob, y, terms), ["arm0-env"], None)
+    assert (band["lower"], band["upper"]) == (
+        alone["verification_band"]["lower"],
+        alone["verification_band"]["upper"],
+    )
 
 
 def test_band_is_narrowest_certified_band() -> None:

@@ -73,3 +73,38 @@ def test_term_top_up_adds_calibration_stream_rows_for_the_short_terms_only() -> 
         update={"dataset": request.dataset.model_copy(update={"term_positives": 0})}
     )
     assert term_top_up(off, scene, split.terms) is None
+
+
+def test_term_top_up_counts_only_the_configurations_that_count() -> None:
+    """With `counts_for` (the model's unproven configurations, in the pipeline), only counting
+    positives join a term's certification, and a short term is topped up until it has enough
+    of those."""
+    dataset = {"train": 10, "test": 0, "calibration": 1000, "term_positives": 150}
+    request = TrainingRequest.model_validate(
+        {"scene": two_arm_scene().model_dump(), "dataset": dataset}
+    )
+    scene = resolve_scene(request.scene)
+
+    def counts_for(q: np.ndarray) -> np.ndarray:
+        return q[:, 0] > 0.0  # half of the configurations, a function of the configuration
+
+    with Labeler(scene, label_options(request), workers=1) as labeler:
+        split = labeler.rows(Rows.of(request.dataset, "calibration", 0, 1000))
+    counting = split.terms & counts_for(split.q)[:, None]
+    every = term_top_up(request, scene, split.terms)
+    top_up = term_top_up(request, scene, counting, counts_for)
+    assert every is not None and top_up is not None and not top_up.overall.any()
+    assert counts_for(top_up.rows.q[top_up.joins.any(axis=1)]).all()
+    assert top_up.labelled >= every.labelled  # fewer positives count: at least as many rows
+    counts = counting.sum(axis=0)
+    short = (counts > 0) & (counts < 150)
+    reached = counts + top_up.joins.sum(axis=0)
+    assert ((reached >= 150) | ~short).all() or top_up.labelled == TERM_TOP_UP_FACTOR * 1000
+    # the overall certification is topped up too while it is short of counting positives
+    overall = int(counting.any(axis=1).sum())
+    wanted = overall + 400
+    both = term_top_up(request, scene, counting, counts_for, overall_positives=wanted)
+    assert both is not None and both.labelled >= top_up.labelled
+    joined = both.rows.rows(both.overall)
+    assert (joined.y == 1).all() and counts_for(joined.q).all()
+    assert overall + len(joined) >= wanted or both.labelled == TERM_TOP_UP_FACTOR * 1000

@@ -40,16 +40,26 @@ class Outcome:
 
 
 def one_request(port: int, payload: bytes) -> Outcome:
+    """One request on its own connection.
+
+    A connection the kernel had queued but uvicorn never accepted is reset when the listening
+    socket closes, so `connect` or `sendall` can fail with a reset as well as a refusal; either
+    way the request never reached the server, and it counts as refused.
+    """
     try:
-        with socket.create_connection(("127.0.0.1", port), timeout=10) as sock:
-            sock.sendall(payload)
-            sent_at = time.monotonic()
-            try:
-                return Outcome(sent_at, read_response(sock).status)
-            except OSError as exc:  # closed unanswered: reset, or EOF before a status line
-                return Outcome(sent_at, None, f"{type(exc).__name__}: {exc}")
-    except ConnectionRefusedError as exc:
+        sock = socket.create_connection(("127.0.0.1", port), timeout=10)
+    except (ConnectionRefusedError, ConnectionResetError) as exc:
         return Outcome(time.monotonic(), None, f"refused: {exc}")
+    with sock:
+        try:
+            sock.sendall(payload)
+        except (BrokenPipeError, ConnectionResetError) as exc:
+            return Outcome(time.monotonic(), None, f"refused: {exc}")
+        sent_at = time.monotonic()
+        try:
+            return Outcome(sent_at, read_response(sock).status)
+        except OSError as exc:  # closed unanswered: reset, or EOF before a status line
+            return Outcome(sent_at, None, f"{type(exc).__name__}: {exc}")
 
 
 def test_sigterm_under_load_drops_nothing_the_server_had_received(

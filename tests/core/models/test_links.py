@@ -12,13 +12,15 @@ import pytest
 import torch
 
 from deepcollide_core import linkskernel
-from deepcollide_core.calibration import TERM_TPR_TARGET
+from deepcollide_core.calibration import OVERALL_POSITIVES, TERM_TPR_TARGET
 from deepcollide_core.clearance import MAX_DISTANCE
+from deepcollide_core.dataset import Dataset
 from deepcollide_core.errors import IncompatibleModel
 from deepcollide_core.fastlinks import FastLinks
 from deepcollide_core.geometry.distances import point_box_distance
 from deepcollide_core.geometry.links import link_geometries
 from deepcollide_core.kinematics import SceneKinematics
+from deepcollide_core.labeling import TERM_TOP_UP_FACTOR, Labeler, Rows, label_options
 from deepcollide_core.linkpairs import PairLayout, link_shapes
 from deepcollide_core.manifest import Manifest
 from deepcollide_core.models import CollisionModel, export_model, import_model
@@ -38,6 +40,7 @@ from deepcollide_core.registry import Registry
 from deepcollide_core.scene import resolve_urdf
 from deepcollide_core.simulation import CollisionWorld
 from deepcollide_core.spec import DatasetSpec, TrainingRequest
+from deepcollide_core.termmargins import proven_colliding_rows
 from deepcollide_core.training.links import focus
 from tests.helpers import two_arm_scene
 
@@ -118,6 +121,14 @@ def _uniform_rows(
         manifest.joint_limits.lower, manifest.joint_limits.upper, (2000, manifest.dof)
     )
     return model, manifest, torch.from_numpy(q).float()
+
+
+def _calibration_split(registry: Registry, manifest: Manifest) -> Dataset:
+    """A stored model's calibration split, labelled again (seeded rows: the same ones)."""
+    dataset = manifest.request.dataset
+    scene = registry.get_scene(manifest.scene_id)
+    with Labeler(scene, label_options(manifest.request), workers=1) as labeler:
+        return labeler.rows(Rows.of(dataset, "calibration", 0, dataset.calibration))
 
 
 def test_trained_model_beats_the_majority_rule_and_reports_its_nets(
@@ -316,6 +327,31 @@ def test_operating_points_say_their_clearance_margin(trained: tuple[Registry, st
         )
 
 
+def test_operating_points_are_certified_on_the_unproven_positives(
+    trained: tuple[Registry, str],
+) -> None:
+    """The calibration split's proved collisions are truly colliding (the inner coverings lie
+    inside the collision shapes) and none of them counts toward a point's bound."""
+    registry, model_id = trained
+    model, manifest, _ = _uniform_rows(registry, model_id, seed=0)
+    calibration = _calibration_split(registry, manifest)
+    proven = proven_colliding_rows(model, calibration.q)
+    assert proven.any() and (calibration.y[proven] == 1).all()
+    unproven = int(((calibration.y == 1) & ~proven).sum())
+    assert unproven < OVERALL_POSITIVES  # so the overall bound was topped up
+    topped_up = manifest.evaluation.term_top_up_rows
+    points = [p for p in manifest.evaluation.operating_points if p.threshold is not None]
+    assert points
+    for point in points:
+        extra = point.model_extra or {}
+        assert point.positives is not None and point.positives > unproven
+        assert point.positives >= OVERALL_POSITIVES or topped_up == TERM_TOP_UP_FACTOR * len(
+            calibration
+        )
+        assert extra["proven_positives"] == int(proven.sum())
+        assert extra["tpr_lower_bound"] >= point.target_tpr
+
+
 def test_focus_visits_every_near_pair_and_weights_the_thinned_far_ones() -> None:
     clearance = torch.tensor([-0.03, -0.01, 0.0, 0.015, 0.05, 0.1, 0.12, 0.14]) / CLEARANCE_UNIT
     targets = torch.stack([(clearance < 0).float(), clearance, torch.ones(8)], dim=1)
@@ -330,15 +366,22 @@ def test_focus_visits_every_near_pair_and_weights_the_thinned_far_ones() -> None
 
 def test_rare_terms_get_top_up_rows_and_are_certified(trained: tuple[Registry, str]) -> None:
     registry, model_id = trained
-    evaluation = registry.get_manifest(model_id).evaluation
+    manifest = registry.get_manifest(model_id)
+    evaluation = manifest.evaluation
     assert evaluation.term_top_up_rows  # 4 000 calibration rows hold < 1 000 positives a term
     wanted = DatasetSpec().term_positives
+    capped = evaluation.term_top_up_rows == TERM_TOP_UP_FACTOR * 4000
+    model, _, _ = _uniform_rows(registry, model_id, seed=0)
+    split = _calibration_split(registry, manifest)
+    own = (split.terms == 1) & ~proven_colliding_rows(model, split.q)[:, None]
+    split_positives = dict(zip(split.term_names, own.sum(axis=0).tolist(), strict=True))
     for point in evaluation.operating_points:
         if point.threshold is None:
             continue
         extra = point.model_extra or {}
         terms = extra["calibration"]["terms"]
-        assert all(term["positives"] >= wanted for term in terms.values())
+        assert capped or all(term["positives"] >= wanted for term in terms.values())
+        assert all(term["positives"] > split_positives[name] for name, term in terms.items())
         certified = [name for name in terms if name not in extra["terms_too_rare_to_certify"]]
         assert certified  # topped-up terms certify on their own positives
         for name in certified:
