@@ -11,7 +11,10 @@ rows), never on the test split. Rows, mean ± std over the seeds:
   strongest geometric alternative; at margin 0 it misses no collision.
 
 Columns: accuracy / TPR / TNR at P = 0.5, TNR at the operating point certified for TPR 99.5 %
-(with its TPR on the test split and on `TERM_TEST_ROWS` more fresh test-stream rows), the
+(the served safety level, certified on the configurations the model does not prove
+colliding; with its TPR on the test split, on the test split's unproven positives and on
+`TERM_TEST_ROWS` more fresh test-stream rows), TNR at the threshold certified for TPR 99.5 %
+over all the calibration split's positives (`over_all_positives`), the
 smallest per-term TPR there (each arm against the obstacles, each pair of arms) on the test
 split and on those rows (the split holds too few positives of the rare arm-pair terms to tell
 99 % from 94 %), µs per configuration at batch 5 000 (served path, FK included, re-measured
@@ -46,6 +49,8 @@ import numpy as np
 import torch
 from paper_setting import OUT, mean_std, report
 
+from deepcollide_core.calibration import operating_point as certify
+from deepcollide_core.calibration import rates
 from deepcollide_core.dataset import Dataset
 from deepcollide_core.evaluation import predict_proba, time_inference
 from deepcollide_core.fastpath import serving_module
@@ -127,6 +132,28 @@ def more_rows_tprs(
         if column.any()
     }
     return float(caught.mean()), terms
+
+
+def over_all_positives(registry: Registry, model_id: str) -> dict[str, float | None]:
+    """Test TPR and TNR at the threshold certified for TPR 99.5 % on the calibration split
+    over every colliding row, proved or not (what the served safety level certified before it
+    left proved collisions out, calibration.py): the issue's operating point, which a client
+    gets by sending that threshold. Rare terms are not topped up here."""
+    manifest = registry.get_manifest(model_id)
+    dataset = manifest.request.dataset
+    with Labeler(registry.get_scene(manifest.scene_id), label_options(manifest.request)) as lab:
+        calibration = lab.rows(Rows.of(dataset, "calibration", 0, dataset.calibration))
+        test = lab.rows(Rows.of(dataset, "test", 0, dataset.test))
+    tensors, _ = registry.load_model(model_id)
+    model = with_term_margins(import_model(tensors, manifest.architecture))
+    scores = predict_proba(model, calibration.q, device="cpu")
+    names = calibration.term_names
+    point = certify(scores, calibration.y, calibration.terms, names, SAFETY)
+    threshold = point["threshold"]
+    if threshold is None:
+        return {"tnr_over_all": None, "tpr_over_all": None}
+    at = rates(predict_proba(model, test.q, device="cpu"), test.y, threshold)
+    return {"tnr_over_all": at["tnr"], "tpr_over_all": at["tpr"]}
 
 
 def figures(
@@ -214,9 +241,10 @@ def table(rows: dict[str, list[dict[str, float | None]]]) -> str:
         "| model | labels | accuracy % | TPR % | TNR % "
         "| TNR % at certified TPR 99.5 % (test TPR / on unproven test positives "
         "/ on +100k test rows) "
+        "| TNR % at TPR 99.5 % certified over all positives (test TPR) "
         "| min per-term TPR % there (test split / +100k test rows, fewest positives) "
         "| µs/config, batch 5 000 (at a safety level) | train s | PyBullet µs/config |\n"
-        "|---|---|---|---|---|---|---|---|---|---|"
+        "|---|---|---|---|---|---|---|---|---|---|---|"
     )
     lines = [header]
     for name, seeds in rows.items():
@@ -231,6 +259,7 @@ def table(rows: dict[str, list[dict[str, float | None]]]) -> str:
             f"| {col('tnr', digits=1)} | {col('tnr_at_safety', digits=1)} "
             f"({col('tpr_at_safety', digits=2)} / {col('unproven_tpr_at_safety', digits=2)} "
             f"/ {col('tpr_at_safety_more_rows', digits=2)}) "
+            f"| {col('tnr_over_all', digits=1)} ({col('tpr_over_all', digits=2)}) "
             f"| {col('min_term_tpr_at_safety', digits=1)} "
             f"/ {col('min_term_tpr_more_rows', digits=1)} "
             f"({col('fewest_term_positives_more_rows', 1.0, 0)}) "
@@ -330,6 +359,7 @@ def main(argv: list[str] | None = None) -> int:
                 more_tpr,
                 more_terms,
             )
+            row.update(over_all_positives(registry, model_id))
             row["us_served"] = timings[name][index][5_000]
             row["us_at_safety"] = timings[f"{name} {SAFETY_PATH}"][index][5_000]
             row["pybullet_us"] = timings["pybullet"][index][5_000]

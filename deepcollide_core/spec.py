@@ -122,7 +122,9 @@ class DatasetSpec(StrictModel):
     scenes where at least 15 % of configurations collide (3 000 positives with no miss). An
     OR-term (an arm against the obstacles, a pair of arms) with fewer than `term_positives`
     positives there gets more fresh uniform calibration rows (`labeling.term_top_up`, at most
-    thirty times the split), so that rare terms are certified too; 0 turns the top-up off.
+    thirty times the split), so that rare terms are certified too, as does the overall bound
+    with fewer than `calibration.OVERALL_POSITIVES` (positives the model proves colliding do
+    not count: calibration.py); 0 turns the top-up off.
 
     `from` (`source` in Python) names an uploaded dataset (`POST /datasets`): its rows are
     shuffled with `seed` and split into `test`, `calibration` and `train` rows (the service and
