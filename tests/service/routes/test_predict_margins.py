@@ -33,7 +33,6 @@ def root(tmp_path_factory: pytest.TempPathFactory) -> Path:
                 "train": 800,
                 "test": 200,
                 "calibration": 2000,
-                "term_positives": 0,
                 "seed": 5,
             },
             "model": {"kind": "deepcollide-links", "params": {"epochs": 2, "hidden": 32}},
