@@ -50,8 +50,9 @@ import torch
 from paper_setting import OUT, mean_std, report
 
 from deepcollide_core.calibration import operating_point as certify
-from deepcollide_core.calibration import rates
+from deepcollide_core.calibration import rates, term_scores
 from deepcollide_core.dataset import Dataset
+from deepcollide_core.decision import collides
 from deepcollide_core.evaluation import predict_proba, time_inference
 from deepcollide_core.fastpath import serving_module
 from deepcollide_core.labeling import Labeler, Rows, label_options
@@ -151,9 +152,16 @@ def over_all_positives(registry: Registry, model_id: str) -> dict[str, float | N
     point = certify(scores, calibration.y, calibration.terms, names, SAFETY)
     threshold = point["threshold"]
     if threshold is None:
-        return {"tnr_over_all": None, "tpr_over_all": None}
-    at = rates(predict_proba(model, test.q, device="cpu"), test.y, threshold)
-    return {"tnr_over_all": at["tnr"], "tpr_over_all": at["tpr"]}
+        return {"tnr_over_all": None, "tpr_over_all": None, "min_term_tpr_over_all": None}
+    test_scores = predict_proba(model, test.q, device="cpu")
+    at = rates(test_scores, test.y, threshold)
+    per_term = term_scores(test_scores, test.terms)
+    terms = [collides(own, threshold).mean() for own in per_term if len(own)]
+    return {
+        "tnr_over_all": at["tnr"],
+        "tpr_over_all": at["tpr"],
+        "min_term_tpr_over_all": float(min(terms)) if terms else None,
+    }
 
 
 def figures(
@@ -241,7 +249,7 @@ def table(rows: dict[str, list[dict[str, float | None]]]) -> str:
         "| model | labels | accuracy % | TPR % | TNR % "
         "| TNR % at certified TPR 99.5 % (test TPR / on unproven test positives "
         "/ on +100k test rows) "
-        "| TNR % at TPR 99.5 % certified over all positives (test TPR) "
+        "| TNR % at TPR 99.5 % certified over all positives (test TPR, min per-term test TPR) "
         "| min per-term TPR % there (test split / +100k test rows, fewest positives) "
         "| µs/config, batch 5 000 (at a safety level) | train s | PyBullet µs/config |\n"
         "|---|---|---|---|---|---|---|---|---|---|---|"
@@ -259,7 +267,8 @@ def table(rows: dict[str, list[dict[str, float | None]]]) -> str:
             f"| {col('tnr', digits=1)} | {col('tnr_at_safety', digits=1)} "
             f"({col('tpr_at_safety', digits=2)} / {col('unproven_tpr_at_safety', digits=2)} "
             f"/ {col('tpr_at_safety_more_rows', digits=2)}) "
-            f"| {col('tnr_over_all', digits=1)} ({col('tpr_over_all', digits=2)}) "
+            f"| {col('tnr_over_all', digits=1)} ({col('tpr_over_all', digits=2)}, "
+            f"{col('min_term_tpr_over_all', digits=1)}) "
             f"| {col('min_term_tpr_at_safety', digits=1)} "
             f"/ {col('min_term_tpr_more_rows', digits=1)} "
             f"({col('fewest_term_positives_more_rows', 1.0, 0)}) "
