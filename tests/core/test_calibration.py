@@ -105,7 +105,7 @@ def test_top_up_positives_certify_a_rare_term_without_touching_the_overall_bound
 
 def test_top_up_positives_that_join_the_overall_bound_certify_it() -> None:
     """A split whose unproven positives are too few for 0.995 (598 with no miss) certifies it
-    with top-up rows that join the overall bound; rows that join only a term do not count."""
+    with top-up rows that join the overall bound; top-up rows that join nothing do not count."""
     rng = np.random.default_rng(8)
     n = 20_000
     y = (rng.random(n) < 0.6).astype(np.uint8)
