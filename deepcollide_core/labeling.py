@@ -35,7 +35,7 @@ from deepcollide_core.dataset import Dataset
 from deepcollide_core.sampling import BLOCK_SIZE, Split, label_dataset, label_rows
 from deepcollide_core.scene import Scene
 from deepcollide_core.simulation import CollisionWorld, LabelOptions, LabelWorld
-from deepcollide_core.spec import DatasetSpec, TrainingRequest, resolve_scene
+from deepcollide_core.spec import TERM_TOP_UP_FACTOR, DatasetSpec, TrainingRequest, resolve_scene
 from deepcollide_core.types import StrictModel
 
 __all__ = [
@@ -56,10 +56,6 @@ __all__ = [
 
 PARALLEL_MIN_ROWS = 2 * BLOCK_SIZE
 """Smaller batches are labelled in this process: a pool round trip would cost more."""
-TERM_TOP_UP_FACTOR = 30
-"""A term top-up labels at most this many times the calibration split's rows more: a pair of
-arms colliding in 0.2 % of configurations then still reaches ~1 000 positives, enough for a
-99 % bound that survives a few misses (with ~400 positives a single miss breaks it)."""
 
 RowsDone = Callable[[int], None]
 """Told how many rows were just labelled, once per block."""

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import math
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, NamedTuple
 
 from pydantic import ConfigDict, Field, Strict, model_validator
 from pydantic_core import to_json
@@ -19,6 +19,7 @@ from deepcollide_core.types import FiniteFloat, StrictModel
 
 __all__ = [
     "DATASET_ID_PATTERN",
+    "LabelledRows",
     "MAX_TEST_SAMPLES",
     "MAX_TRAIN_SAMPLES",
     "MODEL_PARAMS",
@@ -45,6 +46,7 @@ __all__ = [
     "Seed",
     "SpheresParams",
     "SpheresSpec",
+    "TERM_TOP_UP_FACTOR",
     "TrainingRequest",
     "UPLOAD_KINDS",
     "resolve_scene",
@@ -56,6 +58,10 @@ MAX_TRAIN_SAMPLES = 2_000_000
 MAX_TEST_SAMPLES = 200_000
 DATASET_ID_PATTERN = r"^d-[0-9a-f]{16}$"
 """An uploaded dataset's id: a content hash of its configurations, labels and robots."""
+TERM_TOP_UP_FACTOR = 30
+"""A term top-up labels at most this many times the calibration split's rows more: a pair of
+arms colliding in 0.2 % of configurations then still reaches ~1 000 positives, enough for a
+99 % bound that survives a few misses (with ~400 positives a single miss breaks it)."""
 
 
 class GeneratedScene(StrictModel):
@@ -106,6 +112,27 @@ class BudgetSpec(StrictModel):
         if self.seconds is None and self.target_accuracy is None:
             raise ValueError("a budget needs `seconds`, `target_accuracy` or both")
         return self
+
+
+class LabelledRows(NamedTuple):
+    """The most configurations PyBullet labels for one dataset, split by split: what a
+    service's per-request cap (`max_labelled_rows`) is checked against."""
+
+    train: int
+    test: int
+    calibration: int
+    top_up: int
+
+    @property
+    def total(self) -> int:
+        return self.train + self.test + self.calibration + self.top_up
+
+    def breakdown(self) -> str:
+        """`train 200000 + test 5000 + calibration 20000 + top-up ≤ 600000 = 825000`."""
+        return (
+            f"train {self.train} + test {self.test} + calibration {self.calibration} + "
+            f"top-up ≤ {self.top_up} = {self.total}"
+        )
 
 
 class DatasetSpec(StrictModel):
@@ -180,6 +207,21 @@ class DatasetSpec(StrictModel):
                 f"({self.train})"
             )
         return self
+
+    def labelled_rows_upper_bound(self) -> LabelledRows:
+        """The most rows labelling this dataset can ask PyBullet for, before anything runs.
+
+        A budget's rounds grow train up to `budget.max_train`; the top-up labels up to
+        `TERM_TOP_UP_FACTOR` × the calibration split while a term or the overall bound is short
+        (`labeling.term_top_up`; none with `term_positives` 0). Rows are the kept ones:
+        rejection sampling also checks the candidates it turns away. An uploaded dataset's
+        labels are its user's: none.
+        """
+        if self.source is not None:
+            return LabelledRows(0, 0, 0, 0)
+        train = self.train if self.budget is None else self.budget.max_train
+        top_up = TERM_TOP_UP_FACTOR * self.calibration if self.term_positives else 0
+        return LabelledRows(train, self.test, self.calibration, top_up)
 
 
 Recipe = Literal["default", "paper"]

@@ -128,9 +128,12 @@ class ServiceSettings(BaseSettings):
     they are, so a load balancer sends no traffic to a cold replica; `/healthz` never waits."""
     max_queued_jobs: int = Field(default=16, ge=1)
     """Training jobs waiting to run; `POST /scenes` answers 429 beyond it."""
-    max_train_samples: int = Field(default=200_000, ge=10)
-    """Labelled configurations (train + test) one HTTP training request may ask for: a bigger
-    dataset takes hours of PyBullet time and belongs to the CLI or a planned batch run."""
+    max_labelled_rows: int = Field(default=1_000_000, ge=10)
+    """Configurations PyBullet may label for one HTTP training request (or one sweep cell), at
+    worst: train (a budget's `max_train`), test, calibration and the calibration top-up of up
+    to 30 × the calibration split (`DatasetSpec.labelled_rows_upper_bound`); 422 above. Every
+    kind's default dataset fits (tests/service/routes/test_labelled_rows_cap.py); a bigger one
+    takes hours of PyBullet time and belongs to the CLI or a planned batch run."""
     retry_after_s: int = Field(default=1, ge=1, le=3600)
     """Value of `Retry-After` on 429/503 answers."""
     serving_latency_window: int = Field(default=10_000, ge=100)

@@ -107,17 +107,17 @@ async def create_scene(request: Request, state: StateDep) -> SceneCreated:
     PyBullet labels: no `scene` (the upload's robots are the scene), kind `deepcollide` by
     default. A request whose model is already published is still accepted (202): its job
     finishes at once, since training is idempotent by content hash, and it does not count
-    against the cap.
+    against the cap. A dataset whose labelling could exceed `max_labelled_rows` is a 422.
     """
     settings = state.settings
     body = await request.body()
     training = await anyio.to_thread.run_sync(_training_request, body, state.registry)
-    samples = training.dataset.train + training.dataset.test
-    if training.dataset.source is None and samples > settings.max_train_samples:
+    rows = training.dataset.labelled_rows_upper_bound()
+    if rows.total > settings.max_labelled_rows:
         raise input_error(
             ["body", "dataset"],
-            f"train + test = {samples} labelled configurations; this service accepts at most "
-            f"{settings.max_train_samples} per request",
+            f"PyBullet would label up to {rows.breakdown()} configurations; this service labels "
+            f"at most {settings.max_labelled_rows} per request (DEEPCOLLIDE_MAX_LABELLED_ROWS)",
             "too_large",
         )
     scene = await anyio.to_thread.run_sync(resolve_scene, training.scene)

@@ -56,16 +56,18 @@ class SweepOut(BaseModel):
     responses=error_responses(401, 422, 429, 503),
 )
 async def create_sweep(sweep: SweepRequest, state: StateDep) -> SweepCreated:
-    """Queue every cell (a cell already published finishes at once) and the collect job."""
-    samples = max(sweep.dataset.train) + sweep.dataset.test
-    if samples > state.settings.max_train_samples:
+    """Queue every cell (a cell already published finishes at once) and the collect job; a
+    cell whose labelling could exceed `max_labelled_rows` makes the sweep a 422."""
+    cells = await anyio.to_thread.run_sync(expand, sweep)
+    cap = state.settings.max_labelled_rows
+    rows = max((cell.dataset.labelled_rows_upper_bound() for cell in cells), key=lambda r: r.total)
+    if rows.total > cap:
         raise input_error(
             ["body", "dataset"],
-            f"train + test = {samples} labelled configurations per cell; this service accepts "
-            f"at most {state.settings.max_train_samples}",
+            f"PyBullet would label up to {rows.breakdown()} configurations for the largest "
+            f"cell; this service labels at most {cap} per cell (DEEPCOLLIDE_MAX_LABELLED_ROWS)",
             "too_large",
         )
-    cells = await anyio.to_thread.run_sync(expand, sweep)
     async with state.admission:
         queued = await anyio.to_thread.run_sync(state.jobs.queued_count)
         if queued >= state.settings.max_queued_jobs:

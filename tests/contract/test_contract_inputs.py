@@ -303,7 +303,7 @@ def test_urdfs_only_from_pybullet_data(server: ServiceProcess, urdf: str, where:
         ({"generate": {"robots": 1}}, {"extra": 1}, "extra_forbidden", "extra"),
         (
             {"generate": {"robots": 1}},
-            {"dataset": {"train": 150_000, "test": 100_000}},
+            {"dataset": {"train": 1_000_000, "test": 100_000}},
             "too_large",
             "dataset",
         ),

@@ -94,7 +94,7 @@ def test_scene_image_is_a_png(client: TestClient, tiny_model: TinyModel) -> None
         ({"model": {"kind": "deepcollide", "params": {"epochs": 1, "typo": 3}}}, "body"),
         ({"model": {"kind": "boosted-trees"}}, "body"),
         ({"dataset": {"train": "200"}}, "body"),
-        ({"dataset": {"train": 150_000, "test": 100_000}}, "body"),
+        ({"dataset": {"train": 1_000_000, "test": 100_000}}, "body"),
         ({"extra": 1}, "body"),
     ],
 )
