@@ -1,8 +1,9 @@
 """What the tests share besides fixtures: tiny inputs, the Redis databases, apps and workers.
 
 Everything here is small enough to label and train in seconds. The queue tests use one Redis
-server, `DEEPCOLLIDE_TEST_REDIS_URL` (default redis://127.0.0.1:6379), and on it the database
-numbers of `REDIS_DB`, each flushed before and after the tests that use it.
+server, `DEEPCOLLIDE_TEST_REDIS_URL` (default redis://127.0.0.1:6379; .ci/run starts its own),
+and on it the database numbers of `REDIS_DB`, each flushed before and after the tests that use
+it. Without Redis they skip locally and fail in CI (`CI=true`).
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ import sys
 import uuid
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, NoReturn
 
 import httpx
 import numpy as np
@@ -246,14 +247,22 @@ def redis_url(suite: str) -> str:
     return f"{REDIS_SERVER}/{REDIS_DB[suite]}"
 
 
+def skip_unless_ci(reason: str) -> NoReturn:
+    """Skip a test whose service (Redis, redis-server) is missing, but fail it in CI: a CI run
+    that skipped the queue tests would pass without testing the queue. CI sets `CI=true`."""
+    if os.environ.get("CI", "").strip().lower() in ("1", "true", "yes"):
+        pytest.fail(f"{reason}; with CI=true the Redis-backed tests must run", pytrace=False)
+    pytest.skip(reason)
+
+
 @contextlib.contextmanager
 def flushed_database(url: str) -> Iterator[Redis]:
-    """A client on `url`'s database, flushed before and after; skips when no Redis runs."""
+    """A client on `url`'s database, flushed before and after; no Redis: `skip_unless_ci`."""
     client = Redis.from_url(url, socket_connect_timeout=1.0)
     try:
         client.ping()
     except RedisConnectionError:
-        pytest.skip(f"no Redis server at {url}")
+        skip_unless_ci(f"no Redis server at {url}")
     client.flushdb()
     try:
         yield client

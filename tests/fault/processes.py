@@ -23,11 +23,10 @@ from pathlib import Path
 
 import httpx
 import psutil
-import pytest
 from redis import Redis
 from redis.exceptions import ConnectionError as RedisConnectionError
 
-from tests.helpers import REPO_ROOT, free_port
+from tests.helpers import REPO_ROOT, free_port, skip_unless_ci
 
 STARTUP_TIMEOUT_S = 90.0
 """`python -m service` imports torch before it listens: seconds on a loaded 2-core machine."""
@@ -77,7 +76,7 @@ class RedisServer:
 
     def __init__(self, workdir: Path) -> None:
         if shutil.which("redis-server") is None:
-            pytest.skip("redis-server is not installed")
+            skip_unless_ci("redis-server is not installed")
         self.port = free_port()
         self.workdir = workdir
         self.process: subprocess.Popen[bytes] | None = None
