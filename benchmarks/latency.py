@@ -41,6 +41,7 @@ from typing import Any
 import numpy as np
 import torch
 from local_service import running_service
+from report import machine as machine_info
 from serving import run_cell
 
 from deepcollide_core.clearance import ClearanceWorld
@@ -360,11 +361,18 @@ def main(argv: list[str] | None = None) -> int:
         np.asarray(manifest.joint_limits.upper),
         20_000,
     )
+    command = " ".join(["python benchmarks/latency.py", *(sys.argv[1:] if argv is None else argv)])
     if args.profile:
-        print(pair_rows(registry, ids[DEFAULT_MODEL_KIND], q))
-        print(profile_rows(registry, ids[DEFAULT_MODEL_KIND], q))
-        for batch in (1, 20):
-            print(f"\n{python_profile_rows(registry, ids[DEFAULT_MODEL_KIND], q, batch)}")
+        model_id = ids[DEFAULT_MODEL_KIND]
+        pairs, torch_ops = pair_rows(registry, model_id, q), profile_rows(registry, model_id, q)
+        python = {b: python_profile_rows(registry, model_id, q, b) for b in (1, 20)}
+        print(f"{pairs}\n{torch_ops}")
+        for text in python.values():
+            print(f"\n{text}")
+        OUT.mkdir(exist_ok=True)
+        profile: dict[str, Any] = {"command": command, "machine": machine_info(), "models": ids}
+        profile.update(pairs=pairs, torch_ops=torch_ops, python=python)
+        (OUT / "latency-profile.json").write_text(json.dumps(profile, indent=2))  # report.py
         return 0
     results: dict[str, Any] = {"models": ids, "threads": args.threads}
     results["library"] = library_rows(registry, ids, q)
@@ -412,6 +420,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\n{machine}\n\n{text}")
     OUT.mkdir(exist_ok=True)
     (OUT / "latency.md").write_text(f"{machine}\n\n{text}\n")
+    results.update(command=command, machine=machine_info())  # what report.py names under its tables
     (OUT / "latency.json").write_text(json.dumps(results, indent=2))
     return 0
 

@@ -48,6 +48,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 import torch
 from paper_setting import OUT, mean_std, report
+from report import machine
 
 from deepcollide_core.calibration import operating_point as certify
 from deepcollide_core.calibration import rates, term_scores
@@ -279,8 +280,9 @@ def table(rows: dict[str, list[dict[str, float | None]]]) -> str:
     return "\n".join(lines)
 
 
-def scaling(registry: Registry, counts: list[int]) -> str:
-    """Seed 0 at each obstacle count: links (30k), spheres, PyBullet, batch 5 000 and 20."""
+def scaling(registry: Registry, counts: list[int]) -> tuple[str, dict[str, Any]]:
+    """Seed 0 at each obstacle count: links (30k), spheres, PyBullet, batch 5 000 and 20; the
+    table and its data (for report.py)."""
     trained: dict[str, list[str]] = {"deepcollide-links": [], "spheres": []}
     accuracy: dict[str, list[float]] = {"deepcollide-links": [], "spheres": []}
     for count in counts:
@@ -323,7 +325,9 @@ def scaling(registry: Registry, counts: list[int]) -> str:
             f"| {links[5_000]:.1f} / {links[20]:.1f} | {spheres[5_000]:.1f} / {spheres[20]:.1f} "
             f"| {bullet[5_000]:.0f} |"
         )
-    return "\n".join(lines)
+    data: dict[str, Any] = {"obstacles": counts, "seed": 0, "labels": 30_000, "accuracy": accuracy}
+    data["us_per_config"] = {k: v for k, v in timings.items() if not k.endswith(SAFETY_PATH)}
+    return "\n".join(lines), data
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -374,10 +378,13 @@ def main(argv: list[str] | None = None) -> int:
             row["pybullet_us"] = timings["pybullet"][index][5_000]
             rows.setdefault(name, []).append(row)
     text = table(rows)
+    results: dict[str, Any] = {"rows": rows, "scaling": None, "machine": machine()}
+    results["command"] = " ".join(["python benchmarks/precision.py", *(argv or sys.argv[1:])])
     if args.obstacles:
-        text += "\n\n" + scaling(registry, args.obstacles)
+        scaled, results["scaling"] = scaling(registry, args.obstacles)
+        text += "\n\n" + scaled
     args.train, args.test = "30 000 / default", 5_000
-    report("precision", args, text, rows)
+    report("precision", args, text, results)  # precision.json: what report.py renders
     return 0
 
 

@@ -285,7 +285,15 @@ def test_make_help_lists_every_target() -> None:
         ("test-fast", ['-m pytest -q -m "not slow"']),
         ("lint", ["ruff check .", "ruff format --check .", "mypy"]),
         ("demo", ["benchmarks/demo.py"]),
-        ("bench", ["benchmarks/headline.py", "benchmarks/beyond.py", "benchmarks/serving.py"]),
+        (
+            "bench",
+            [
+                "benchmarks/headline.py",
+                "benchmarks/beyond.py",
+                "benchmarks/serving.py",
+                "benchmarks/report.py",
+            ],
+        ),
         ("serve", [".venv/bin/python -m service"]),
         ("worker", [".venv/bin/python -m worker"]),
         ("docker-build", ["docker build -f docker/Dockerfile "]),
@@ -348,6 +356,7 @@ def test_scripts_the_makefile_runs_exist() -> None:
         "benchmarks/headline.py",
         "benchmarks/beyond.py",
         "benchmarks/serving.py",
+        "benchmarks/report.py",
     }
     for script in scripts:
         assert (ROOT / script).is_file(), f"make runs {script}, which does not exist"
