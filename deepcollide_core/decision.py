@@ -2,8 +2,9 @@
 
 The convention everywhere: a configuration collides iff its probability ≥ the threshold,
 `DEFAULT_THRESHOLD` unless a request names another or a safety level the model stored (its
-operating points, chosen on validation). Verified mode hands the rows inside the model's
-uncertain band to an exact labeler (PyBullet) and answers with its labels there.
+operating points, certified on its calibration split: calibration.py). Verified mode hands the
+rows inside the model's uncertain band (certified there for 99.95 % agreement with PyBullet)
+to an exact labeler (PyBullet) and answers with its labels there.
 """
 
 from __future__ import annotations
