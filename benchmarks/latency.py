@@ -17,7 +17,7 @@ Models come from `--registry` (e.g. benchmarks/out/registry after precision.py) 
 are trained here briefly (speed depends on a model's size, not on its accuracy).
 
     python benchmarks/latency.py                   # ~10 min on 2 cores, machine otherwise idle
-    python benchmarks/latency.py --default-run     # + the ~3 min default job
+    python benchmarks/latency.py --default-run     # + the default job, end to end
 """
 
 from __future__ import annotations

@@ -6,7 +6,7 @@ rows), never on the test split. Rows, mean ± std over the seeds:
 
 - `deepcollide-links` at the paper's 30 000 uniform training labels;
 - `deepcollide-links` on its default dataset (what `POST /scenes` trains without a `dataset`
-  block: 200 000 uniform labels, sized to fit about three minutes of labelling + training);
+  block: 200 000 uniform labels; its job's wall time is in docs/PERFORMANCE.md);
 - `spheres`: the conservative sphere covering (10 spheres a link, fitted once per URDF), the
   strongest geometric alternative; at margin 0 it misses no collision.
 
