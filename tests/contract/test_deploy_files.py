@@ -7,6 +7,7 @@ Dockerfiles, copied paths, make targets, scripts and the torch pin that keeps CI
 
 from __future__ import annotations
 
+import ast
 import fnmatch
 import importlib.util
 import json
@@ -386,6 +387,49 @@ def test_readme_documents_the_test_command() -> None:
     readme = ROOT / "README.md"
     assert readme.is_file(), "README.md is missing"
     assert any("make test" in line for line in readme.read_text().splitlines())
+
+
+DOCS = ["README.md", "docs/API.md", "docs/PERFORMANCE.md", "docs/RESULTS.md", "docs/RELIABILITY.md"]
+
+
+def test_readme_is_a_front_door_that_links_the_docs() -> None:
+    """At most 300 lines; the two commands; links to the four docs; every make target it names
+    exists; every relative link and image in it and the docs points at a file that exists."""
+    readme = (ROOT / "README.md").read_text()
+    assert len(readme.splitlines()) <= 300
+    assert "make demo" in readme and "make test" in readme
+    for doc in DOCS[1:]:
+        assert f"]({doc})" in readme, f"README.md does not link {doc}"
+    targets = {line.split()[0] for line in make("help").splitlines() if line.strip()}
+    named = set(re.findall(r"`make ([a-z][a-z-]*)", readme))
+    assert named <= targets, f"README names make targets that do not exist: {named - targets}"
+    for doc in DOCS:
+        path = ROOT / doc
+        for target in re.findall(r"\]\(([^)#\s]+)\)", path.read_text()):
+            if "://" in target:
+                continue
+            assert (path.parent / target).exists(), f"{doc} links {target}, which does not exist"
+
+
+def test_each_figure_appears_once() -> None:
+    """A figure is shown in one place (README or one doc), so it comes from one run."""
+    shown: dict[str, list[str]] = {}
+    for doc in DOCS:
+        path = ROOT / doc
+        for target in re.findall(r"!\[[^\]]*\]\(([^)\s]+)\)", path.read_text()):
+            figure = (path.parent / target).resolve().relative_to(ROOT).as_posix()
+            shown.setdefault(figure, []).append(doc)
+    assert shown, "no figure shown at all"
+    twice = {figure: docs for figure, docs in shown.items() if len(docs) > 1}
+    assert not twice, f"figures shown more than once: {twice}"
+
+
+def test_readme_python_examples_are_valid_python() -> None:
+    readme = (ROOT / "README.md").read_text()
+    blocks = re.findall(r"```python\n(.*?)```", readme, flags=re.DOTALL)
+    assert blocks
+    for block in blocks:
+        ast.parse(block)
 
 
 def test_no_file_cites_documents_a_user_of_the_repository_does_not_have() -> None:
