@@ -28,7 +28,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from deepcollide_core import linkskernel
+from deepcollide_core import linkedges, linkskernel
 from deepcollide_core.clearance import MAX_DISTANCE
 from deepcollide_core.linkpairs import Candidates
 from deepcollide_core.models import CollisionModel
@@ -43,7 +43,7 @@ from deepcollide_core.models.links import (
     settled_values,
 )
 
-__all__ = ["SMALL_ROWS", "FastLinks", "kernel_tables"]
+__all__ = ["SMALL_ROWS", "FastLinks", "kernel_nets", "kernel_tables"]
 
 SMALL_ROWS = 512
 """Pairs below which a network runs in float32: a bfloat16 (oneDNN) product has a fixed cost
@@ -113,6 +113,30 @@ class _FastNet(nn.Module):
     def _apply(self, fn: Any, recurse: bool = True) -> _FastNet:
         self._lists = {}
         return super()._apply(fn, recurse)
+
+    def kernel_net(self, trained: bool) -> linkedges.KernelNet:
+        """These float32 weights as the compiled edge walk reads them."""
+        weights, biases = self._plain(small=True)
+
+        def f32(tensor: torch.Tensor) -> np.ndarray:
+            return np.ascontiguousarray(tensor.detach().cpu().numpy(), dtype=np.float32)
+
+        width = weights[0].shape[1]
+        hidden = [f32(w) for w in weights[1:-1]]
+        return linkedges.KernelNet(
+            first=f32(weights[0]),
+            type_rows=f32(self.type_rows),
+            type_rows_b=f32(self.type_rows_b),
+            hidden=np.stack(hidden) if hidden else np.zeros((0, width, width), np.float32),
+            hidden_bias=(
+                np.stack([f32(b) for b in biases[:-1]])
+                if hidden
+                else np.zeros((0, width), np.float32)
+            ),
+            out=f32(weights[-1][:, 0]),
+            out_bias=float(biases[-1][0]),
+            trained=trained,
+        )
 
 
 def _frozen_list(tensors: list[torch.Tensor], dtype: torch.dtype) -> nn.ParameterList:
@@ -195,6 +219,7 @@ class FastLinks(nn.Module):
         self.ball = _FastNet(nets["sphere"], 3, count, False, dtype)  # type: ignore[arg-type]
         self.link = _FastNet(nets["link"], 2 * points, count, True, dtype)  # type: ignore[arg-type]
         self.tables = kernel_tables(self) if linkskernel.available() else None
+        self.nets = kernel_nets(self) if self.tables is not None else None
 
     def frames(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Every link's rotation (n, G, 3, 3) and origin (n, G, 3), bases included."""
@@ -355,6 +380,66 @@ class FastLinks(nn.Module):
             result = result.scatter_reduce(0, found.rows, values, "amin")
         return result.to(q.device)
 
+    def walk_edges(
+        self,
+        segments: np.ndarray,
+        steps: np.ndarray,
+        cut: float,
+        band: tuple[float, float] | None,
+        earliest: bool,
+    ) -> linkedges.EdgeWalk | None:
+        """Edges (m, 2, dof) walked in the compiled pass (linkedges.py), a point colliding at
+        clearance ≤ `cut` metres; None where that pass is not there (no numba)."""
+        if self.tables is None or self.nets is None:
+            return None
+        return linkedges.walk_edges(
+            self.tables,
+            self.nets,
+            segments,
+            steps,
+            cut,
+            band,
+            earliest,
+            MAX_DISTANCE,
+            PROVEN_OFFSET,
+        )
+
+
+def kernel_nets(fast: FastLinks) -> linkedges.KernelNets:
+    """The three pair networks' float32 weights for the compiled edge walk."""
+    return linkedges.KernelNets(
+        box=fast.box.kernel_net(fast.trained["box"]),
+        sphere=fast.ball.kernel_net(fast.trained["sphere"]),
+        link=fast.link.kernel_net(fast.trained["link"]),
+    )
+
+
+def _flat_pairs(box: np.ndarray, ball: np.ndarray, link: np.ndarray, links: int) -> np.ndarray:
+    """(P, 4): kind, index in its kind, global link, other end (a link, or links + obstacle)."""
+    rows = [
+        np.column_stack([np.full(len(pairs), kind), np.arange(len(pairs)), pairs[:, 0], other])
+        for kind, pairs, other in (
+            (0, box, box[:, 1] + links),
+            (1, ball, ball[:, 1] + links),
+            (2, link, link[:, 1]),
+        )
+    ]
+    return np.ascontiguousarray(np.concatenate(rows).astype(np.int64).reshape(-1, 4))
+
+
+def _outer_reach(
+    link_type: torch.Tensor, link_centre: torch.Tensor, bounds: Any | None
+) -> np.ndarray:
+    """(G,) metres: the farthest any outer covering sphere of each link reaches from the link's
+    bounding-sphere centre (0 without coverings)."""
+    types = link_type.cpu().numpy()
+    if bounds is None:
+        return np.zeros(len(types))
+    centres = bounds.outer_centres.detach().cpu().double().numpy()[types]  # (G, K, 3)
+    radii = bounds.outer_radii.detach().cpu().double().numpy()[types]  # (G, K)
+    offset = centres - link_centre.detach().cpu().double().numpy()[:, None]
+    return np.ascontiguousarray((np.linalg.norm(offset, axis=2) + radii).max(axis=1))
+
 
 def kernel_tables(fast: FastLinks) -> linkskernel.KernelTables:
     """The compiled pass's constants of a model (geometry in float64)."""
@@ -385,6 +470,12 @@ def kernel_tables(fast: FastLinks) -> linkskernel.KernelTables:
         ball_reach2=f64(layout.ball_reach) ** 2,
         link_pairs=i64(layout.link_pairs),
         link_reach2=f64(layout.link_reach) ** 2,
+        flat_pairs=_flat_pairs(
+            i64(layout.box_pairs), i64(layout.ball_pairs), i64(layout.link_pairs), layout.num_links
+        ),
+        flat_reach2=np.concatenate(
+            [f64(r) ** 2 for r in (layout.box_reach, layout.ball_reach, layout.link_reach)]
+        ),
         box_margin=f64(fast.env_margin[layout.box_pairs[:, 0]]),
         ball_margin=f64(fast.env_margin[layout.ball_pairs[:, 0]]),
         link_margin=f64(fast.pair_margin[layout.link_pairs[:, 0], layout.link_pairs[:, 1]]),
@@ -397,6 +488,7 @@ def kernel_tables(fast: FastLinks) -> linkskernel.KernelTables:
         outer_radii=f64(bounds.outer_radii) if bounds else empty[1],
         inner_centres=f64(bounds.inner_centres) if bounds else empty[0],
         inner_radii=f64(bounds.inner_radii) if bounds else empty[1],
+        outer_reach=_outer_reach(layout.link_type, layout.link_centre, bounds),
         has_bounds=bounds is not None,
         keypoints=f64(layout.type_keypoints),
         frequencies=f64(fast.box.frequencies),

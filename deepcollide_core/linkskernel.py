@@ -19,7 +19,7 @@ import math
 import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -42,9 +42,9 @@ def available() -> bool:
     return njit is not None
 
 
-@dataclass(frozen=True)
-class KernelTables:
-    """Every constant the compiled pass reads, as contiguous numpy arrays (float64 geometry)."""
+class KernelTables(NamedTuple):
+    """Every constant the compiled pass reads, as contiguous numpy arrays (float64 geometry);
+    a named tuple, so compiled code takes it whole."""
 
     parent: np.ndarray  # (L,) int64: parent moving link, or -1 - robot for a robot's base
     column: np.ndarray  # (L,) int64: the joint angle that drives it, -1 if fixed
@@ -61,6 +61,9 @@ class KernelTables:
     ball_reach2: np.ndarray
     link_pairs: np.ndarray  # (Pl, 2) int64: (global link, global link)
     link_reach2: np.ndarray
+    flat_pairs: np.ndarray  # (P, 4) int64, every pair above: kind (0 box, 1 sphere, 2 link),
+    # index in its kind, global link, and the other end in [links (G); obstacles (O)]
+    flat_reach2: np.ndarray  # (P,)
     box_margin: np.ndarray  # (Pb,) the pair's term margin (metres), subtracted from its answer
     ball_margin: np.ndarray
     link_margin: np.ndarray
@@ -73,6 +76,7 @@ class KernelTables:
     outer_radii: np.ndarray  # (T, K)
     inner_centres: np.ndarray
     inner_radii: np.ndarray
+    outer_reach: np.ndarray  # (G,) how far each link's outer covering reaches from its centre
     has_bounds: bool
     keypoints: np.ndarray  # (T, P, 3)
     frequencies: np.ndarray  # (F,)
@@ -104,6 +108,54 @@ def _untransform(rot: np.ndarray, origin: np.ndarray, v: np.ndarray) -> np.ndarr
 
 
 @_jit
+def _frames_one(
+    q: np.ndarray,
+    parent: np.ndarray,
+    column: np.ndarray,
+    kind: np.ndarray,
+    parts: np.ndarray,
+    base: np.ndarray,
+    moving_global: np.ndarray,
+    base_global: np.ndarray,
+    out: np.ndarray,
+    moving: np.ndarray,
+    joint: np.ndarray,
+) -> None:
+    """World transforms of every link (bases included) of one configuration `q` (dof,) into
+    `out` (G, 4, 4); `moving` (L, 4, 4) and `joint` (4, 4) are scratch. Written out as loops
+    into preallocated arrays: numba's `@` on a 4×4 is a BLAS call, and with a temporary per
+    joint it cost 18 µs per configuration (docs/PERFORMANCE.md)."""
+    for r in range(base.shape[0]):
+        out[base_global[r]] = base[r]
+    for j in range(parent.shape[0]):
+        s, c, t = 0.0, 0.0, 0.0
+        if kind[j] == 1:
+            angle = q[column[j]]
+            s, c = math.sin(angle), 1.0 - math.cos(angle)
+        elif kind[j] == 2:
+            t = q[column[j]]
+        for a in range(4):
+            for b in range(4):
+                joint[a, b] = (
+                    parts[j, 0, a, b]
+                    + s * parts[j, 1, a, b]
+                    + c * parts[j, 2, a, b]
+                    + t * parts[j, 3, a, b]
+                )
+        p = parent[j]
+        frame = base[-1 - p] if p < 0 else moving[p]
+        for a in range(4):
+            for b in range(4):
+                moving[j, a, b] = (
+                    frame[a, 0] * joint[0, b]
+                    + frame[a, 1] * joint[1, b]
+                    + frame[a, 2] * joint[2, b]
+                    + frame[a, 3] * joint[3, b]
+                )
+        out[moving_global[j]] = moving[j]
+
+
+@_jit
 def _frames(
     q: np.ndarray,
     parent: np.ndarray,
@@ -115,42 +167,25 @@ def _frames(
     base_global: np.ndarray,
     links: int,
 ) -> np.ndarray:
-    """(n, G, 4, 4) world transforms of every link (bases included). Written out as loops
-    into preallocated arrays: numba's `@` on a 4×4 is a BLAS call, and with a temporary per
-    joint it cost 18 µs per configuration (docs/PERFORMANCE.md)."""
+    """(n, G, 4, 4) world transforms of every link of each configuration (`_frames_one`)."""
     n = q.shape[0]
     out = np.zeros((n, links, 4, 4))
     moving = np.zeros((parent.shape[0], 4, 4))
     joint = np.empty((4, 4))
     for i in range(n):
-        for r in range(base.shape[0]):
-            out[i, base_global[r]] = base[r]
-        for j in range(parent.shape[0]):
-            s, c, t = 0.0, 0.0, 0.0
-            if kind[j] == 1:
-                angle = q[i, column[j]]
-                s, c = math.sin(angle), 1.0 - math.cos(angle)
-            elif kind[j] == 2:
-                t = q[i, column[j]]
-            for a in range(4):
-                for b in range(4):
-                    joint[a, b] = (
-                        parts[j, 0, a, b]
-                        + s * parts[j, 1, a, b]
-                        + c * parts[j, 2, a, b]
-                        + t * parts[j, 3, a, b]
-                    )
-            p = parent[j]
-            frame = base[-1 - p] if p < 0 else moving[p]
-            for a in range(4):
-                for b in range(4):
-                    moving[j, a, b] = (
-                        frame[a, 0] * joint[0, b]
-                        + frame[a, 1] * joint[1, b]
-                        + frame[a, 2] * joint[2, b]
-                        + frame[a, 3] * joint[3, b]
-                    )
-            out[i, moving_global[j]] = moving[j]
+        _frames_one(
+            q[i],
+            parent,
+            column,
+            kind,
+            parts,
+            base,
+            moving_global,
+            base_global,
+            out[i],
+            moving,
+            joint,
+        )
     return out
 
 
@@ -341,6 +376,69 @@ def _canonical(points: np.ndarray, cube: bool) -> np.ndarray:
 
 
 @_jit
+def _box_input(
+    frame: np.ndarray,
+    keypoints: np.ndarray,
+    rot: np.ndarray,
+    pos: np.ndarray,
+    half: np.ndarray,
+    cube: bool,
+    frequencies: np.ndarray,
+    row: np.ndarray,
+) -> None:
+    """One link–box pair's network input into `row`: the link's keypoints (P, 3) in the box's
+    canonical frame, Fourier-encoded, then the half extents."""
+    points = keypoints.shape[0]
+    local = np.empty((points, 3))
+    for k in range(points):
+        local[k] = _untransform(rot, pos, _transform(frame, keypoints[k]))
+    at = _fourier(_canonical(local, cube).ravel(), frequencies, row, 0)
+    row[at : at + 3] = half
+
+
+@_jit
+def _sphere_input(
+    frame: np.ndarray, pos: np.ndarray, radius: float, frequencies: np.ndarray, row: np.ndarray
+) -> None:
+    """One link–sphere pair's network input into `row`: the centre in the link's frame,
+    Fourier-encoded, then the radius."""
+    centre = _untransform(frame, frame[:3, 3].copy(), pos)
+    at = _fourier(centre, frequencies, row, 0)
+    row[at] = radius
+
+
+@_jit
+def _link_input(
+    fa: np.ndarray,
+    fb: np.ndarray,
+    keypoints_a: np.ndarray,
+    keypoints_b: np.ndarray,
+    frequencies: np.ndarray,
+    row: np.ndarray,
+) -> None:
+    """One link–link pair's network input into `row` (a: the lower link type): b's keypoints
+    in a's frame, then a's in b's, Fourier-encoded."""
+    points = keypoints_a.shape[0]
+    values = np.empty(6 * points)
+    for k in range(points):
+        wb = _transform(fb, keypoints_b[k])
+        wa = _transform(fa, keypoints_a[k])
+        values[3 * k : 3 * k + 3] = _untransform(fa, fa[:3, 3].copy(), wb)
+        values[3 * points + 3 * k : 3 * points + 3 * k + 3] = _untransform(fb, fb[:3, 3].copy(), wa)
+    _fourier(values, frequencies, row, 0)
+
+
+def input_width(points: int, frequencies: int, kind: int) -> int:
+    """Columns of a network's input row (kind 0 box, 1 sphere, 2 link), before the one-hot
+    link types (which serving folds into a gathered first-layer bias)."""
+    geometry = (3 * points, 3, 6 * points)[kind]
+    return geometry * (1 + 2 * frequencies) + (3, 1, 0)[kind]
+
+
+_input_width = _jit(input_width)
+
+
+@_jit
 def _obstacle_features(
     frames: np.ndarray,
     found: np.ndarray,
@@ -357,28 +455,27 @@ def _obstacle_features(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Rows of a box (or sphere) network's input for the ambiguous pairs; their link types."""
     m = found.shape[0]
-    points = keypoints.shape[1]
-    geometry = 3 * points if box else 3
-    width = geometry * (1 + 2 * frequencies.shape[0]) + (3 if box else 1)
+    width = _input_width(keypoints.shape[1], frequencies.shape[0], 0 if box else 1)
     x = np.empty((m, width), dtype=np.float32)
     kinds = np.empty(m, dtype=np.int64)
+    row = np.empty(width)
     for r in range(m):
         i, p = found[r, 0], found[r, 1]
         g, o = pairs[p, 0], pairs[p, 1]
-        frame = frames[i, g]
         kinds[r] = types[g]
-        row = np.empty(width)
         if box:
-            local = np.empty((points, 3))
-            for k in range(points):
-                world = _transform(frame, keypoints[types[g], k])
-                local[k] = _untransform(rot[o], pos[o], world)
-            at = _fourier(_canonical(local, cube[o]).ravel(), frequencies, row, 0)
-            row[at : at + 3] = half[o]
+            _box_input(
+                frames[i, g],
+                keypoints[types[g]],
+                rot[o],
+                pos[o],
+                half[o],
+                cube[o],
+                frequencies,
+                row,
+            )
         else:
-            centre = _untransform(frame, frame[:3, 3].copy(), pos[o])
-            at = _fourier(centre, frequencies, row, 0)
-            row[at] = radius[o]
+            _sphere_input(frames[i, g], pos[o], radius[o], frequencies, row)
         x[r] = row
     return x, kinds
 
@@ -394,27 +491,19 @@ def _link_features(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Rows of the link–link network's input (lower link type first); both types."""
     m = found.shape[0]
-    points = keypoints.shape[1]
-    width = 6 * points * (1 + 2 * frequencies.shape[0])
+    width = _input_width(keypoints.shape[1], frequencies.shape[0], 2)
     x = np.empty((m, width), dtype=np.float32)
     kinds = np.empty((m, 2), dtype=np.int64)
+    row = np.empty(width)
     for r in range(m):
         i, p = found[r, 0], found[r, 1]
         a, b = pairs[p, 0], pairs[p, 1]
         if types[a] > types[b]:
             a, b = b, a
-        fa, fb = frames[i, a], frames[i, b]
         kinds[r, 0], kinds[r, 1] = types[a], types[b]
-        values = np.empty(6 * points)
-        for k in range(points):
-            wb = _transform(fb, keypoints[types[b], k])
-            wa = _transform(fa, keypoints[types[a], k])
-            values[3 * k : 3 * k + 3] = _untransform(fa, fa[:3, 3].copy(), wb)
-            values[3 * points + 3 * k : 3 * points + 3 * k + 3] = _untransform(
-                fb, fb[:3, 3].copy(), wa
-            )
-        row = np.empty(width)
-        _fourier(values, frequencies, row, 0)
+        _link_input(
+            frames[i, a], frames[i, b], keypoints[types[a]], keypoints[types[b]], frequencies, row
+        )
         x[r] = row
     return x, kinds
 

@@ -21,14 +21,22 @@ from torch import nn
 from deepcollide_core.decision import DEFAULT_THRESHOLD, Answer, decide, threshold_for
 from deepcollide_core.errors import IncompatibleModel, InvalidInput
 from deepcollide_core.evaluation import predict_proba
+from deepcollide_core.fastlinks import FastLinks
 from deepcollide_core.fastpath import BF16_ACCURACY_TOLERANCE, serving_module, warm_up
 from deepcollide_core.labeling import label_options
+from deepcollide_core.linkedges import EdgeWalk
 from deepcollide_core.manifest import Manifest, OperatingPoint, VerificationBand
 from deepcollide_core.models import CollisionModel, import_model
-from deepcollide_core.models.links import with_term_margins
+from deepcollide_core.models.links import clearance_of_probability, with_term_margins
 from deepcollide_core.registry import Registry
 from deepcollide_core.scene import Scene
-from deepcollide_core.segments import MAX_SEGMENT_POINTS, SegmentAnswer, interpolate, summarise
+from deepcollide_core.segments import (
+    MAX_SEGMENT_POINTS,
+    SegmentAnswer,
+    interpolate,
+    intervals_within,
+    summarise,
+)
 from deepcollide_core.simulation import CollisionWorld
 
 __all__ = ["EVERY_ROW", "LIMIT_TOLERANCE", "Predictor", "resolve_device"]
@@ -188,11 +196,18 @@ class Predictor:
         threshold: float | None = None,
         safety: float | None = None,
         verify: bool = False,
+        earliest: bool = True,
         max_points: int = MAX_SEGMENT_POINTS,
     ) -> SegmentAnswer:
         """Edge checks for planners: each straight segment (m, 2, dof) sampled at most
-        `resolution` rad apart per joint (endpoints included), every point answered in one
-        batch; free iff every point is. Validation as strict as `validate`."""
+        `resolution` rad apart per joint (endpoints included); free iff every point is.
+        Validation as strict as `validate`; `max_points` caps the points a call may need.
+
+        A links model on the CPU walks the edges in its compiled pass, coarse to fine,
+        stopping at the first colliding point (linkedges.py); `configurations` then counts the
+        points it answered. With `earliest` the first collision reported is the smallest
+        colliding fraction; without, the first one found (a planner that only asks "free?").
+        Other models answer every point in one batch."""
         try:
             array = np.asarray(segments, dtype=np.float64)
         except (TypeError, ValueError) as error:
@@ -203,12 +218,57 @@ class Predictor:
             )
         self.validate(array.reshape(-1, self.dof))  # endpoints in limits ⇒ every point is
         cut = threshold_for(self.operating_points, safety, threshold, f"model {self.model_id}")
+        module = self.safety_module if safety is not None else self.module
+        if self.device == "cpu" and isinstance(module, FastLinks) and 0.0 < cut < 1.0:
+            steps = intervals_within(array, resolution, max_points)
+            walk = module.walk_edges(
+                array,
+                steps,
+                clearance_of_probability(cut),
+                self._clearance_band() if verify else None,
+                earliest,
+            )
+            if walk is not None:
+                return self._walked(array, steps, walk, cut, earliest)
         points = interpolate(array, resolution, max_points)
         q = points.q.astype(np.float32)
         probability = self.predict_proba(q, validated=True, safety=safety is not None)
         answer = self.decide(q, probability, cut, verify)
         free, first = summarise(points, answer.collision)
         return SegmentAnswer(free, first, len(q), int(answer.verified.sum()), cut)
+
+    def _clearance_band(self) -> tuple[float, float]:
+        """Verified mode's band as clearances (metres): P in [lower, upper] ⇔ clearance in
+        [c(upper), c(lower)]; a bound at 0 or 1 (or none stored: every point) is open."""
+        if self.scene is None:
+            raise InvalidInput(f"model {self.model_id} has no scene for PyBullet to re-check")
+        band = self.verification_band or EVERY_ROW
+        low = clearance_of_probability(band.upper) if band.upper < 1.0 else -math.inf
+        high = clearance_of_probability(band.lower) if band.lower > 0.0 else math.inf
+        return low, high
+
+    def _walked(
+        self, segments: np.ndarray, steps: np.ndarray, walk: EdgeWalk, cut: float, earliest: bool
+    ) -> SegmentAnswer:
+        """The answer of a compiled edge walk, PyBullet deciding its uncertain points (in the
+        order walked, or by fraction with `earliest`), each edge stopping at its first exact
+        collision."""
+        hit = walk.hit.copy()
+        verified = 0
+        for edge in np.unique(walk.uncertain[:, 0]):
+            indices = walk.uncertain[walk.uncertain[:, 0] == edge, 1]
+            if hit[edge] >= 0:
+                indices = indices[indices < hit[edge]]
+            for k in np.sort(indices) if earliest else indices:
+                start, end = segments[edge]
+                point = start + (k / steps[edge]) * (end - start)
+                verified += 1
+                if self.exact_labels(point[None].astype(np.float32))[0]:
+                    hit[edge] = k
+                    break
+        fraction = (hit / steps).tolist()
+        first = [None if h < 0 else f for h, f in zip(hit.tolist(), fraction, strict=True)]
+        return SegmentAnswer(hit < 0, first, walk.checked, verified, cut)
 
     def logit_gradient(self, q: Any) -> tuple[np.ndarray, np.ndarray]:
         """(collision logits (n,), d logit / dq (n, dof)) for rows of `q`, by autograd through

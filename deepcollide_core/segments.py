@@ -22,6 +22,8 @@ __all__ = [
     "SegmentPoints",
     "TooManyPoints",
     "interpolate",
+    "intervals",
+    "intervals_within",
     "points_needed",
     "summarise",
 ]
@@ -43,6 +45,9 @@ class SegmentAnswer:
     configurations: int  # points checked
     verified: int  # of them, re-checked by PyBullet
     threshold: float
+    uncertified_terms: list[str] | None = None
+    """At a safety level, the OR-terms answered without a certificate of their own
+    (`Predictor.uncertified_terms`); None when no safety level was asked."""
 
 
 @dataclass(frozen=True)
@@ -56,7 +61,7 @@ class SegmentPoints:
     count: int  # m
 
 
-def _steps(segments: np.ndarray, resolution: float) -> np.ndarray:
+def intervals(segments: np.ndarray, resolution: float) -> np.ndarray:
     """Intervals per segment: the largest joint step divided by the resolution, at least 1
     (float: a tiny resolution may ask for more than an int64 holds, refused by the caller)."""
     span = np.abs(segments[:, 1] - segments[:, 0]).max(axis=1)
@@ -74,10 +79,27 @@ def _checked(segments: np.ndarray, resolution: float) -> np.ndarray:
 
 def points_needed(segments: np.ndarray, resolution: float) -> int:
     """How many configurations `interpolate` would check (endpoints included)."""
-    total = float((_steps(_checked(segments, resolution), resolution) + 1).sum())
+    total = float((intervals(_checked(segments, resolution), resolution) + 1).sum())
     if not math.isfinite(total):
         raise InvalidInput(f"segments must be finite numbers and resolution {resolution} > 0")
     return int(total)
+
+
+def intervals_within(segments: np.ndarray, resolution: float, max_points: int) -> np.ndarray:
+    """Intervals per segment (m,) int64, checked: `InvalidInput` for a bad shape or
+    resolution, `TooManyPoints` if the segments need more than `max_points` configurations."""
+    array = _checked(segments, resolution)
+    steps = intervals(array, resolution)
+    needed = float((steps + 1).sum())
+    if not math.isfinite(needed):
+        raise InvalidInput(f"segments must be finite numbers and resolution {resolution} > 0")
+    if needed > max_points:
+        raise TooManyPoints(
+            f"these {len(array)} segments need {int(needed)} configurations at resolution "
+            f"{resolution} rad, more than the {max_points} one request may check: send fewer "
+            "or shorter segments, or a coarser resolution"
+        )
+    return steps.astype(np.int64)
 
 
 def interpolate(
@@ -86,14 +108,7 @@ def interpolate(
     """Points along every segment (m, 2, dof), at most `resolution` radians apart per joint;
     `TooManyPoints` if that would be more than `max_points` configurations."""
     array = _checked(segments, resolution)
-    needed = points_needed(array, resolution)
-    if needed > max_points:
-        raise TooManyPoints(
-            f"these {len(array)} segments need {needed} configurations at resolution "
-            f"{resolution} rad, more than the {max_points} one request may check: send fewer "
-            "or shorter segments, or a coarser resolution"
-        )
-    steps = _steps(array, resolution).astype(np.int64)
+    steps = intervals_within(array, resolution, max_points)
     counts = steps + 1
     segment = np.repeat(np.arange(len(array)), counts)
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]])

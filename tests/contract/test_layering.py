@@ -40,7 +40,7 @@ CORE_LAYERS: list[set[str]] = [
     {"models"},
     {"training"},
     {"evaluation", "calibration", "termmargins"},
-    {"linkskernel", "fastlinks", "fastpath", "predictor"},
+    {"linkskernel", "linkedges", "fastlinks", "fastpath", "predictor"},
     {"budget", "pipeline", "sweep"},
     {"cli"},
 ]

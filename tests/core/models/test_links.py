@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from deepcollide_core import linkskernel
+from deepcollide_core import linkedges, linkskernel
 from deepcollide_core.calibration import OVERALL_POSITIVES, TERM_TPR_TARGET
 from deepcollide_core.clearance import MAX_DISTANCE
 from deepcollide_core.dataset import Dataset
@@ -38,6 +38,7 @@ from deepcollide_core.pipeline import run_training
 from deepcollide_core.predictor import Predictor
 from deepcollide_core.registry import Registry
 from deepcollide_core.scene import resolve_urdf
+from deepcollide_core.segments import SegmentAnswer, interpolate, summarise
 from deepcollide_core.simulation import CollisionWorld
 from deepcollide_core.spec import DatasetSpec, TrainingRequest
 from deepcollide_core.termmargins import proven_colliding_rows
@@ -242,6 +243,100 @@ def test_fast_path_answers_as_the_model(trained: tuple[Registry, str]) -> None:
             )
         bf16 = FastLinks(model, torch.bfloat16)(q)
         assert float(((bf16 > 0) == (reference > 0)).float().mean()) > 0.995
+
+
+def test_per_configuration_pass_equals_the_batch_passes(trained: tuple[Registry, str]) -> None:
+    """The edge walk's per-configuration clearance is the compiled batch pass's and the torch
+    pass's within 1e-5 m (positions in float64, products in float32 in all three)."""
+    registry, model_id = trained
+    tensors, manifest = registry.load_model(model_id)
+    model = import_model(tensors, manifest.architecture)
+    rng = np.random.default_rng(12)
+    q = rng.uniform(manifest.joint_limits.lower, manifest.joint_limits.upper, (1000, manifest.dof))
+    q32 = torch.from_numpy(q).float()
+    for margins in (False, True):
+        fast = FastLinks(model, margins=margins).eval()
+        assert fast.tables is not None and fast.nets is not None
+        walked = linkedges.clearances(fast.tables, fast.nets, q, MAX_DISTANCE, PROVEN_OFFSET)
+        with torch.no_grad():
+            compiled = fast.compiled_clearance(q32).double().numpy()
+            eager = fast.clearance(q32).double().numpy()
+        np.testing.assert_allclose(walked, compiled, atol=1e-5)
+        np.testing.assert_allclose(walked, eager, atol=1e-5)
+        assert (walked < MAX_DISTANCE).mean() > 0.2  # the rows reach pairs, not just the cap
+
+
+def test_rake_visits_every_point_once_spread_out_first() -> None:
+    for steps in (1, 2, 7, 30, 64):
+        order = np.empty(steps + 1, dtype=np.int64)
+        linkedges._rake(steps, order)
+        assert sorted(order.tolist()) == list(range(steps + 1))
+        assert order[0] == steps and order[-1] == 0  # the new state first, the known one last
+        if steps >= 8:  # then the middle, and the next two split the halves
+            assert order[1] == steps // 2
+            assert order[2] < steps // 2 < order[3]
+            # after 2^k interior points no gap between visited points exceeds steps / 2^k
+            for k in (2, 3):
+                seen = np.sort(np.concatenate([[0], order[: 2**k]]))
+                assert np.diff(seen).max() <= math.ceil(steps / 2**k)
+
+
+def _planner_edges(predictor: Predictor, count: int, seed: int) -> np.ndarray:
+    """Edges as a planner asks them: from configurations PyBullet calls free toward random
+    targets 1.5 rad away (clipped to the limits)."""
+    rng = np.random.default_rng(seed)
+    assert predictor.scene is not None
+    with CollisionWorld(predictor.scene) as world:
+        q = rng.uniform(predictor.lower, predictor.upper, (8 * count, predictor.dof))
+        start = q[~world.label(q).collision.astype(bool)][:count]
+    direction = rng.normal(size=start.shape)
+    direction *= 1.5 / np.abs(direction).max(axis=1, keepdims=True)
+    end = np.clip(start + direction, predictor.lower, predictor.upper)
+    return np.stack([start, end], axis=1)
+
+
+def _batch_answer(predictor: Predictor, segments: np.ndarray, **options: object) -> SegmentAnswer:
+    """The batch path's answer: every point interpolated and answered in one call."""
+    cut = predictor.threshold_for(options.get("safety"), options.get("threshold"))  # type: ignore[arg-type]
+    points = interpolate(segments, 0.05)
+    q = points.q.astype(np.float32)
+    probability = predictor.predict_proba(q, safety=options.get("safety") is not None)
+    answer = predictor.decide(q, probability, cut, bool(options.get("verify", False)))
+    free, first = summarise(points, answer.collision)
+    return SegmentAnswer(free, first, len(q), int(answer.verified.sum()), cut)
+
+
+@pytest.mark.parametrize(
+    "options",
+    [{}, {"threshold": 0.2}, {"threshold": 0.9}, {"safety": 0.995}, {"verify": True}],
+    ids=["default", "threshold-0.2", "threshold-0.9", "safety", "verify"],
+)
+def test_edge_walk_answers_as_every_point_would(
+    trained: tuple[Registry, str], options: dict[str, object]
+) -> None:
+    """The compiled walk (rake order, early exit) decides every edge as answering all its
+    points in one batch does, reports the same first collision, and checks fewer points."""
+    registry, model_id = trained
+    predictor = Predictor.load(registry, model_id)
+    segments = _planner_edges(predictor, 60, seed=13)
+    expected = _batch_answer(predictor, segments, **options)
+    walked = predictor.check_segments(segments, 0.05, **options)  # type: ignore[arg-type]
+    assert 5 <= int((~expected.free).sum()) <= 55  # both kinds of edge are asked
+    np.testing.assert_array_equal(walked.free, expected.free)
+    assert walked.first_collision == pytest.approx(expected.first_collision)
+    assert walked.threshold == expected.threshold
+    if options.get("verify"):  # PyBullet re-checks fewer points: each edge stops at its first
+        assert 0 < walked.verified < expected.verified  # exact collision
+    else:  # colliding edges stopped early
+        assert walked.configurations < expected.configurations
+        assert walked.verified == 0
+    quick = predictor.check_segments(segments, 0.05, earliest=False, **options)  # type: ignore[arg-type]
+    np.testing.assert_array_equal(quick.free, expected.free)
+    assert quick.configurations <= walked.configurations
+    for first, earliest in zip(quick.first_collision, walked.first_collision, strict=True):
+        assert (first is None) == (earliest is None)
+        if first is not None and earliest is not None:
+            assert first >= earliest  # a colliding point, maybe not the first
 
 
 def test_configurations_proven_colliding_ask_no_network(trained: tuple[Registry, str]) -> None:

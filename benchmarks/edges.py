@@ -1,0 +1,204 @@
+"""A planner's unit of work, timed: edges and small batches, beside PyBullet on the same work.
+
+On the paper's seed-0 21-DoF scene (3 Kuka arms, 25 obstacles) with the 30k-label default
+kind (`deepcollide-links`, trained here once and kept in benchmarks/out/registry, the model
+`benchmarks/precision.py` trains for that row), one thread, public API only:
+
+- one edge: `Predictor.check_segments(edge[None], 0.05, …)` on 1.5 rad straight segments
+  from configurations PyBullet calls free toward random targets (largest joint move 1.5 rad,
+  31 points at 0.05 rad), median over the edges: "free?" (`earliest=False`, what a
+  planner's `checkMotion` asks: the first colliding point found ends the edge) at threshold
+  0.5 and at the certified safety level 0.995, and "first collision" (`earliest=True`: the
+  smallest colliding fraction, as `/predict/segments` reports by default); PyBullet on the
+  same edges one point at a time from the start, stopping at the first collision (what an
+  exact checker with early exit does);
+- 64 such edges in one call, per edge (PyBullet: its mean over the same 64 edges);
+- `predict_proba` at batch 1, 20 and 5 000, per configuration, against PyBullet one
+  configuration at a time on the same rows.
+
+Every ratio is PyBullet's time over ours in the same run. Results go to
+benchmarks/out/edges.json too.
+
+    python benchmarks/edges.py            # ~6 min on 2 cores (training ~5 min the first time)
+    python benchmarks/edges.py --quick    # a smoke run: a tiny model, 64 edges
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import subprocess
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from precision import requests
+
+from deepcollide_core.pipeline import run_training
+from deepcollide_core.predictor import Predictor
+from deepcollide_core.registry import Registry
+from deepcollide_core.segments import interpolate
+from deepcollide_core.simulation import CollisionWorld
+from deepcollide_core.spec import TrainingRequest
+
+OUT = Path(__file__).parent / "out"
+EDGE_RAD = 1.5
+RESOLUTION = 0.05
+
+
+def request(quick: bool, hidden: int | None) -> TrainingRequest:
+    """precision.py's 30k row on seed 0 (`hidden`: its narrower variant), or a tiny one-epoch
+    model for a smoke run."""
+    if quick:
+        return TrainingRequest.model_validate(
+            {
+                "scene": {"generate": {"robots": 3, "obstacles": 25, "seed": 0}},
+                "dataset": {"train": 3_000, "test": 500, "calibration": 2_000, "seed": 0},
+                "model": {"kind": "deepcollide-links", "params": {"epochs": 1}},
+            }
+        )
+    suffix = "" if hidden is None else f", hidden {hidden}"
+    widths = () if hidden is None else (hidden,)
+    return requests(0, hidden=widths)[f"deepcollide-links, 30k labels{suffix}"]
+
+
+def planner_edges(world: CollisionWorld, predictor: Predictor, count: int, seed: int) -> np.ndarray:
+    """Edges (count, 2, dof) from free configurations toward targets 1.5 rad away."""
+    rng = np.random.default_rng(seed)
+    starts: list[np.ndarray] = []
+    while len(starts) < count:
+        q = rng.uniform(predictor.lower, predictor.upper, (4 * count, predictor.dof))
+        starts.extend(q[~world.label(q).collision.astype(bool)])
+    start = np.array(starts[:count])
+    direction = rng.normal(size=start.shape)
+    direction *= EDGE_RAD / np.abs(direction).max(axis=1, keepdims=True)
+    end = np.clip(start + direction, predictor.lower, predictor.upper)
+    return np.stack([start, end], axis=1)
+
+
+def pybullet_edge(world: CollisionWorld, edge: np.ndarray) -> bool:
+    """Free? One point at a time from the start, stopping at the first collision."""
+    points = interpolate(edge[None], RESOLUTION).q
+    return not any(world.label(q[None]).collision[0] for q in points)
+
+
+def best_seconds(call: Callable[[], Any], repeats: int) -> float:
+    best = float("inf")
+    for _ in range(repeats):
+        began = time.perf_counter()
+        call()
+        best = min(best, time.perf_counter() - began)
+    return best
+
+
+def cpu_name() -> str:
+    try:
+        lines = subprocess.run(["lscpu"], capture_output=True, text=True).stdout.splitlines()
+    except OSError:
+        return platform.processor()
+    return next((line.split(":", 1)[1].strip() for line in lines if "Model name" in line), "?")
+
+
+def edge_rows(
+    predictor: Predictor, world: CollisionWorld, edges: np.ndarray
+) -> list[dict[str, Any]]:
+    """One edge per call (median over the edges) and 64 per call (per edge), against
+    PyBullet's early exit on the same edges."""
+    exact = [best_seconds(lambda e=e: pybullet_edge(world, e), 1) for e in edges]
+    batches = [edges[i : i + 64] for i in range(0, len(edges) - 63, 64)]
+    exact_batches = [sum(exact[i : i + 64]) / 64 for i in range(0, len(edges) - 63, 64)]
+    rows = []
+    for label, options in (
+        ("free?, threshold 0.5", {"earliest": False}),
+        ("free?, safety 0.995", {"earliest": False, "safety": 0.995}),
+        ("first collision, safety 0.995", {"earliest": True, "safety": 0.995}),
+    ):
+
+        def check(segments: np.ndarray, options: dict[str, Any] = options) -> Any:
+            return predictor.check_segments(segments, RESOLUTION, **options)
+
+        check(edges[:2])  # compiled and warm
+        one = [best_seconds(lambda e=e: check(e[None]), 3) for e in edges]
+        rows.append(row(f"one edge, {label}", statistics.median(one), statistics.median(exact)))
+        if batches:
+            many = statistics.median([best_seconds(lambda b=b: check(b), 3) / 64 for b in batches])
+            rows.append(
+                row(f"64 edges per call, per edge, {label}", many, statistics.median(exact_batches))
+            )
+    return rows
+
+
+def batch_rows(predictor: Predictor, world: CollisionWorld) -> list[dict[str, Any]]:
+    """`predict_proba` per configuration at batch 1, 20 and 5 000 against PyBullet one
+    configuration at a time on the same rows."""
+    q = np.random.default_rng(1).uniform(predictor.lower, predictor.upper, (5_000, predictor.dof))
+    q = q.astype(np.float32)
+    exact = statistics.median([best_seconds(lambda r=r: world.label(r[None]), 1) for r in q[:300]])
+    rows = []
+    for batch in (1, 20, 5_000):
+        chunks = [q[i : i + batch] for i in range(0, min(len(q), 300 * batch), batch)]
+        seconds = statistics.median(
+            [best_seconds(lambda c=c: predictor.predict_proba(c), 3) for c in chunks]
+        )
+        rows.append(row(f"predict_proba, batch {batch}, per configuration", seconds / batch, exact))
+    return rows
+
+
+def rejected_row(predictor: Predictor, world: CollisionWorld, edges: np.ndarray) -> dict[str, Any]:
+    """How many of the edges the certified level rejects, and how many PyBullet does."""
+    answer = predictor.check_segments(edges, RESOLUTION, safety=0.995, earliest=False)
+    exact = sum(not pybullet_edge(world, edge) for edge in edges)
+    return {
+        "call": "edges rejected at safety 0.995 / by PyBullet",
+        "ours_us": int((~answer.free).sum()),
+        "pybullet_us": int(exact),
+        "ratio": None,
+    }
+
+
+def row(call: str, ours: float, exact: float) -> dict[str, Any]:
+    return {"call": call, "ours_us": ours * 1e6, "pybullet_us": exact * 1e6, "ratio": exact / ours}
+
+
+def table(rows: list[dict[str, Any]]) -> str:
+    lines = ["| call | ours µs | PyBullet µs | ratio |", "|---|---|---|---|"]
+    for r in rows:
+        if r["ratio"] is None:
+            lines.append(f"| {r['call']} | {r['ours_us']} | {r['pybullet_us']} | |")
+        else:
+            lines.append(
+                f"| {r['call']} | {r['ours_us']:.1f} | {r['pybullet_us']:.1f} | ×{r['ratio']:.1f} |"
+            )
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--quick", action="store_true", help="tiny model, 64 edges")
+    parser.add_argument("--edges", type=int, default=300)
+    parser.add_argument("--hidden", type=int, help="the 30k row with pair networks this wide")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+    registry = Registry(OUT / ("registry-quick" if args.quick else "registry"))
+    model_id = run_training(request(args.quick, args.hidden), registry)
+    predictor = Predictor.load(registry, model_id)
+    assert predictor.scene is not None
+    with CollisionWorld(predictor.scene) as world:
+        edges = planner_edges(world, predictor, 64 if args.quick else args.edges, seed=0)
+        rows = edge_rows(predictor, world, edges)
+        rows += batch_rows(predictor, world) + [rejected_row(predictor, world, edges)]
+    print(f"model {model_id}, {len(edges)} edges, one thread, CPU: {cpu_name()}")
+    print(table(rows))
+    out = OUT / ("edges-quick.json" if args.quick else "edges.json")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"model_id": model_id, "cpu": cpu_name(), "rows": rows}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
