@@ -2,7 +2,8 @@
 
 Seeds 0–2 (the authors' environments: 3 Kuka arms, 25 obstacles), 5 000 uniform test
 configurations, every threshold certified on the calibration split (20 000 fresh uniform
-rows), never on the test split. Rows, mean ± std over the seeds:
+rows; a links model's term margins fitted on one half, its levels certified on the other),
+never on the test split. Rows, mean ± std over the seeds:
 
 - `deepcollide-links` at the paper's 30 000 uniform training labels;
 - `deepcollide-links` on its default dataset (what `POST /scenes` trains without a `dataset`
@@ -54,15 +55,17 @@ from deepcollide_core.calibration import operating_point as certify
 from deepcollide_core.calibration import rates, term_scores
 from deepcollide_core.dataset import Dataset
 from deepcollide_core.decision import collides
-from deepcollide_core.evaluation import predict_proba, time_inference
+from deepcollide_core.evaluation import time_inference
 from deepcollide_core.fastpath import serving_module
 from deepcollide_core.labeling import Labeler, Rows, label_options
 from deepcollide_core.models import import_model
 from deepcollide_core.models.links import with_term_margins
 from deepcollide_core.pipeline import PYBULLET_TIMING_ROWS, label_request, run_training
+from deepcollide_core.predictor import Predictor
 from deepcollide_core.registry import Registry
 from deepcollide_core.simulation import CollisionWorld
 from deepcollide_core.spec import TrainingRequest
+from deepcollide_core.termmargins import calibration_parts
 
 FIGURES = Path(__file__).resolve().parents[1] / "docs" / "figures"
 SAFETY = 0.995
@@ -124,9 +127,7 @@ def more_rows_tprs(
     ]
     if threshold is None:
         return None, {}
-    tensors, manifest = registry.load_model(model_id)
-    model = with_term_margins(import_model(tensors, manifest.architecture))
-    prob = predict_proba(model, positives.q, device="cpu")
+    prob = Predictor.load(registry, model_id).predict_proba(positives.q, safety=True)
     caught = prob >= threshold
     terms = {
         name: {"positives": int(column.sum()), "tpr": float(caught[column == 1].mean())}
@@ -137,24 +138,26 @@ def more_rows_tprs(
 
 
 def over_all_positives(registry: Registry, model_id: str) -> dict[str, float | None]:
-    """Test TPR and TNR at the threshold certified for TPR 99.5 % on the calibration split
-    over every colliding row, proved or not (what the served safety level certified before it
-    left proved collisions out, calibration.py): the issue's operating point, which a client
-    gets by sending that threshold. Rare terms are not topped up here."""
+    """Test TPR and TNR at the threshold certified for TPR 99.5 % over every colliding row,
+    proved or not (what the served safety level certified before it left proved collisions
+    out, calibration.py), on the calibration split's certify part (the rows that fitted no
+    term margin), scored by the served safety pass: the issue's operating point, which a
+    client does not get by sending that threshold (a raw threshold answers without the
+    margins). Rare terms are not topped up here."""
     manifest = registry.get_manifest(model_id)
     dataset = manifest.request.dataset
     with Labeler(registry.get_scene(manifest.scene_id), label_options(manifest.request)) as lab:
-        calibration = lab.rows(Rows.of(dataset, "calibration", 0, dataset.calibration))
+        split = lab.rows(Rows.of(dataset, "calibration", 0, dataset.calibration))
         test = lab.rows(Rows.of(dataset, "test", 0, dataset.test))
-    tensors, _ = registry.load_model(model_id)
-    model = with_term_margins(import_model(tensors, manifest.architecture))
-    scores = predict_proba(model, calibration.q, device="cpu")
+    predictor = Predictor.load(registry, model_id)
+    _, calibration = calibration_parts(predictor.model, split)
+    scores = predictor.predict_proba(calibration.q, safety=True)
     names = calibration.term_names
     point = certify(scores, calibration.y, calibration.terms, names, SAFETY)
     threshold = point["threshold"]
     if threshold is None:
         return {"tnr_over_all": None, "tpr_over_all": None, "min_term_tpr_over_all": None}
-    test_scores = predict_proba(model, test.q, device="cpu")
+    test_scores = predictor.predict_proba(test.q, safety=True)
     at = rates(test_scores, test.y, threshold)
     per_term = term_scores(test_scores, test.terms)
     terms = [collides(own, threshold).mean() for own in per_term if len(own)]

@@ -4,16 +4,37 @@ A planner asks for a safety level — "call at least 99.5 % of colliding configu
 colliding". The pipeline labels a dedicated calibration split of fresh uniform configurations
 (`DatasetSpec.calibration`), never trained or selected on. At a threshold t the model catches
 k of its P colliding rows; the one-sided Clopper–Pearson bound turns (k, P) into a lower bound
-on the true TPR that holds with probability ≥ `CONFIDENCE` over the draw of the split. The
-stored threshold of a target is the highest one whose bound reaches it overall and whose
-bound for every OR-term (each arm against the obstacles, each pair of arms) with enough
-positives to certify on its own reaches `TERM_TPR_TARGET` (or the target, if lower); terms too
-rare to certify are reported as such. A term's own bound rests on far fewer positives than the
+on the true TPR. The stored threshold of a target is the highest one whose bound reaches it
+overall and whose bound for every OR-term (each arm against the obstacles, each pair of arms)
+with enough positives to certify on its own reaches `TERM_TPR_TARGET` (or the target, if
+lower); terms too rare to certify are reported as such, and answers at that level name them
+(`decision.uncertified_terms`). A term's own bound rests on far fewer positives than the
 overall one, so certifying each term at the overall target would lower the threshold much
-more than the term's TPR needs. Top-up rows (`labeling.term_top_up`, fresh uniform rows
-labelled after the split) join the certifications that were short of positives when they were
-drawn: a rare term's own, and the overall one while it has fewer than `OVERALL_POSITIVES`. A
-target no threshold can certify stores `threshold: None` and the number of calibration labels
+more than the term's TPR needs.
+
+One statement, one confidence: with probability ≥ `CONFIDENCE` over the draw of the rows a
+level is certified on, its overall bound and every per-term bound hold together. Each of the
+1 + T bounds is at `bound_confidence` = 1 − (1 − CONFIDENCE)/(1 + T) (Bonferroni), T the
+scene's OR-terms, all of them: fixed before any row is drawn, the level does not depend on
+which terms turn out certifiable.
+
+Why a bound holds at a threshold chosen on its own rows (`_certify`): the number of misses m
+allowed depends on P alone, so a term's threshold is the (m + 1)-th lowest of P i.i.d. scores;
+the chance a fresh positive scores below it is then at most the (m + 1)-th of P uniform order
+statistics, Beta(m + 1, P − m), which is exactly what the Clopper–Pearson bound of P − m
+successes in P inverts (the conformal argument; ties only help). The stored threshold is the
+lowest of the overall and term thresholds, so it catches at least what each of them does:
+every stored `tpr_lower_bound` is that of its own order statistic, valid at the stored one.
+
+The rows a level is certified on chose nothing else: term margins (termmargins.py) are fitted
+on a disjoint part of the calibration stream, and the scores are those of the pass that
+answers safety requests (`fastpath.serving_module` with margins, in `CERTIFIED_DTYPE`).
+
+Top-up rows (`labeling.term_top_up`, fresh uniform rows labelled after the split) join the
+certifications that were short of positives when they were drawn: a rare term's own, and the
+overall one while it has fewer than `OVERALL_POSITIVES`. Whether a row joins term t depends
+only on how many positives of t came before, so t's positives stay i.i.d. given their number.
+A target no threshold can certify stores `threshold: None` and the number of calibration labels
 that would certify it (`labels_to_certify`), which is what the predictor's refusal says.
 
 Rows the model proves colliding (`proven`: a links model's inner sphere coverings penetrate,
@@ -28,16 +49,18 @@ holds ~650 unproven positives, hence the overall top-up.
 The verify band [lower, upper] around the decision threshold is chosen the same way: the
 narrowest band outside which the Clopper–Pearson upper bound on the rate of wrong answers is at
 most 1 − `VERIFY_TARGET_AGREEMENT`, so that answers re-checked by PyBullet inside it and kept
-outside agree with PyBullet at the target rate, with the same confidence.
+outside agree with PyBullet at the target rate, with confidence `CONFIDENCE` (a statement of
+its own, about the default answers, which no margin changes: certified on the whole split).
 
-Every figure is also reported on the test split, once. The decision rule is
-`decision.collides`: collision iff probability ≥ threshold.
+Every figure is also reported on the test split, once, and on the validation split. The
+decision rule is `decision.collides`: collision iff probability ≥ threshold.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -46,13 +69,16 @@ from scipy.stats import beta
 from deepcollide_core.decision import DEFAULT_THRESHOLD, collides
 
 __all__ = [
+    "CERTIFIED_DTYPE",
     "CONFIDENCE",
     "OVERALL_POSITIVES",
     "SAFETY_TARGETS",
     "TERM_TPR_TARGET",
-    "TermRows",
     "VERIFY_TARGET_AGREEMENT",
+    "FitPositives",
+    "TermRows",
     "band_performance",
+    "bound_confidence",
     "calibrate",
     "certified_band",
     "certified_threshold",
@@ -66,7 +92,11 @@ __all__ = [
 ]
 
 CONFIDENCE = 0.95
-"""Probability over the calibration draw that a certified bound holds."""
+"""Probability over the calibration draw that a certificate holds: a safety level's overall
+bound and all its per-term bounds together (each at `bound_confidence`), or the verify band's."""
+CERTIFIED_DTYPE = "float32"
+"""The dtype safety levels are certified, and so answered, in (`Predictor`): the served pass
+in bfloat16 is not certified."""
 SAFETY_TARGETS = (0.99, 0.995, 0.999)
 """Target TPRs every model certifies (or says what certifying them would take)."""
 TERM_TPR_TARGET = 0.99
@@ -81,9 +111,24 @@ says row i is a positive of term t that joins t's certification, `overall[i]` th
 the overall one (`labeling.TermTopUp`)."""
 OVERALL_POSITIVES = 5_000
 """The positives the overall certification wants at least (topped up, `labeling.term_top_up`,
-where the split holds fewer that count): 0.999 needs 2 995 with no miss, 0.995 with 5 000
-allows 14 misses, so the stored threshold sits near the model's true quantile rather than at
-its lowest-scored positive."""
+where the split holds fewer that count): 0.999 needs 2 995 with no miss at 95 %, 0.995 with
+5 000 allows 14, so the stored threshold sits near the model's true quantile rather than at
+its lowest-scored positive (fewer at the Bonferroni level of a scene with many terms)."""
+
+
+@dataclass(frozen=True)
+class FitPositives:
+    """The positives the term margins were fitted on (`termmargins.fit_term_margins`),
+    overall and per OR-term: reported beside the certify rows' own."""
+
+    overall: int
+    terms: Mapping[str, int]
+
+
+def bound_confidence(terms: int, confidence: float = CONFIDENCE) -> float:
+    """The level of each of a safety level's 1 + `terms` bounds (overall, one per OR-term of
+    the scene) for all of them to hold together with `confidence` (Bonferroni)."""
+    return 1.0 - (1.0 - confidence) / (terms + 1)
 
 
 def lower_bound(successes: int, trials: int, confidence: float = CONFIDENCE) -> float:
@@ -121,16 +166,25 @@ def _most_misses(positives: int, target: float, confidence: float) -> int | None
     return low
 
 
+def _certify(scores: np.ndarray, target: float, confidence: float) -> tuple[float, float] | None:
+    """(threshold, TPR bound) on these positives' scores: the (m + 1)-th lowest score, m the
+    most misses that still bound the TPR at `target`, and that bound, which holds at the
+    threshold with `confidence` because m depends on the number of scores alone (module
+    docstring); None when even no miss would not reach `target`."""
+    ordered = np.sort(np.asarray(scores, dtype=np.float64))
+    misses = _most_misses(len(ordered), target, confidence)
+    if misses is None:
+        return None
+    return float(ordered[misses]), lower_bound(len(ordered) - misses, len(ordered), confidence)
+
+
 def certified_threshold(
     prob: np.ndarray, positive: np.ndarray, target: float, confidence: float = CONFIDENCE
 ) -> float | None:
     """The highest threshold whose Clopper–Pearson TPR bound on the rows `positive` of `prob`
     reaches `target`, or None when there are too few positives to certify it."""
-    scores = np.sort(np.asarray(prob, dtype=np.float64)[np.asarray(positive, dtype=bool)])
-    misses = _most_misses(len(scores), target, confidence)
-    if misses is None:
-        return None
-    return float(scores[min(misses, len(scores) - 1)])
+    certified = _certify(np.asarray(prob)[np.asarray(positive, dtype=bool)], target, confidence)
+    return None if certified is None else certified[0]
 
 
 def rates(prob: np.ndarray, y: np.ndarray, threshold: float) -> dict[str, float | None]:
@@ -154,17 +208,26 @@ def term_scores(
 
 
 def _term_rates(
-    scores: Sequence[np.ndarray], names: Sequence[str], threshold: float
+    scores: Sequence[np.ndarray],
+    names: Sequence[str],
+    threshold: float,
+    bounds: Sequence[float | None] | None = None,
+    fit: FitPositives | None = None,
 ) -> dict[str, dict[str, Any]]:
-    """Per OR-term: its positives and the share of them called colliding (for any reason)."""
+    """Per OR-term: its positives and the share of them called colliding (for any reason);
+    with `bounds`, its certified TPR bound (None: not certified), with `fit`, the positives
+    its margin was fitted on."""
     out: dict[str, dict[str, Any]] = {}
-    for positives, name in zip(scores, names, strict=True):
+    for t, (positives, name) in enumerate(zip(scores, names, strict=True)):
         caught = int(collides(positives, threshold).sum())
         out[name] = {
             "positives": len(positives),
             "tpr": caught / len(positives) if len(positives) else None,
-            "tpr_lower_bound": lower_bound(caught, len(positives)),
         }
+        if bounds is not None:
+            out[name]["tpr_lower_bound"] = bounds[t]
+        if fit is not None:
+            out[name]["fit_positives"] = fit.terms.get(name, 0)
     return out
 
 
@@ -174,51 +237,55 @@ def operating_point(
     terms: np.ndarray,
     names: Sequence[str],
     target: float,
-    confidence: float = CONFIDENCE,
     extra: TermRows | None = None,
     proven: np.ndarray | None = None,
+    fit: FitPositives | None = None,
 ) -> dict[str, Any]:
     """One certified safety level on calibration rows (prob, y, per-term labels): `target`
     overall, `TERM_TPR_TARGET` (at most `target`) for each term, each on its positives and
-    those `extra` adds to it, every bound on the positives not `proven` colliding."""
+    those `extra` adds to it, every bound on the positives not `proven` colliding, all 1 + T
+    of them together at `CONFIDENCE`. `fit`: the positives the margins were fitted on."""
+    confidence = bound_confidence(len(names))
     unproven = np.ones(len(y), bool) if proven is None else ~np.asarray(proven, dtype=bool)
     certified = (y == 1) & unproven
     positives = prob[certified]
     if extra is not None:
         positives = np.concatenate([positives, extra[0][extra[2]]])
-    overall = certified_threshold(positives, np.ones(len(positives), bool), target, confidence)
+    overall = _certify(positives, target, confidence)
+    rate = float(certified.mean()) if len(y) else 0.0
     point: dict[str, Any] = {
         "target_tpr": target,
-        "confidence": confidence,
+        "confidence": CONFIDENCE,
+        "bound_confidence": confidence,
+        "bounds": len(names) + 1,
         "positives": len(positives),
         "proven_positives": int(((y == 1) & ~unproven).sum()),
-        "labels_to_certify": labels_to_certify(target, float(certified.mean()) if len(y) else 0),
+        "labels_to_certify": labels_to_certify(target, rate, confidence),
     }
+    if fit is not None:
+        point["fit_positives"] = fit.overall
     if overall is None:
         return {**point, "threshold": None}
-    candidates = [overall]
-    uncertified = []
     scores = term_scores(prob[unproven], terms[unproven], extra)
     term_target = min(target, TERM_TPR_TARGET)
-    for own, name in zip(scores, names, strict=True):
-        term = certified_threshold(own, np.ones(len(own), bool), term_target, confidence)
-        if term is None:
-            uncertified.append(name)
-        else:
-            candidates.append(term)
-    threshold = min(candidates)
+    own = [_certify(s, term_target, confidence) for s in scores]
+    threshold = min([overall[0], *(term[0] for term in own if term is not None)])
     caught = int(collides(positives, threshold).sum())
     return {
         **point,
         "threshold": threshold,
         "misses": point["positives"] - caught,
-        "tpr_lower_bound": lower_bound(caught, point["positives"], confidence),
+        "tpr_lower_bound": overall[1],
         "term_target_tpr": term_target,
-        "terms_too_rare_to_certify": uncertified,
+        "terms_too_rare_to_certify": [
+            name for name, term in zip(names, own, strict=True) if term is None
+        ],
         "calibration": {
             **rates(prob, y, threshold),
             "unproven_tpr": caught / point["positives"],
-            "terms": _term_rates(scores, names, threshold),
+            "terms": _term_rates(
+                scores, names, threshold, [None if t is None else t[1] for t in own], fit
+            ),
         },
     }
 
@@ -284,35 +351,44 @@ def calibrate(
     names: Sequence[str],
     test: tuple[np.ndarray, np.ndarray, np.ndarray] | None,
     extra: TermRows | None = None,
-    default: tuple[np.ndarray, np.ndarray | None] | None = None,
     proven: tuple[np.ndarray, np.ndarray | None] | None = None,
+    *,
+    band: tuple[np.ndarray, np.ndarray] | None = None,
+    band_test: np.ndarray | None = None,
+    validation: tuple[np.ndarray, np.ndarray] | None = None,
+    fit: FitPositives | None = None,
 ) -> dict[str, Any]:
     """Everything the manifest stores: the certified operating points and verify band, from
-    (probabilities, labels, per-term labels) of the calibration split and the rare terms'
-    top-up rows `extra`, with test figures. `default`: the probabilities (calibration, test)
-    of the model's default answers, if the safety levels answer otherwise (term margins):
-    the verify band, around the default threshold, is certified on those. `proven`: the
-    (calibration, test) rows the model proves colliding, left out of the operating points'
-    certification (`extra` must not mark them); the band is about every answer, so it
-    keeps them."""
+    (probabilities, labels, per-term labels) of the rows the points are certified on and the
+    rare terms' top-up rows `extra`, as the safety levels answer, with test (and
+    `validation`: probabilities, labels) figures. `proven`: the (calibration, test) rows the
+    model proves colliding, left out of the operating points' certification (`extra` must not
+    mark them). `band`: (probabilities, labels) of the model's default answers on the rows the
+    verify band is certified on, and `band_test` on the test rows, where they differ from the
+    safety levels' (term margins); the band is about every answer, so it keeps proven rows.
+    `fit`: the positives the term margins were fitted on."""
     prob, y, terms = calibration
     proven_calibration, proven_test = (None, None) if proven is None else proven
     points = [
-        operating_point(prob, y, terms, names, target, extra=extra, proven=proven_calibration)
+        operating_point(prob, y, terms, names, target, extra, proven_calibration, fit)
         for target in SAFETY_TARGETS
     ]
-    band_prob, band_test = default if default is not None else (prob, None)
-    limits = certified_band(band_prob, y)
-    band: dict[str, Any] | None = None
+    band_prob, band_y = band if band is not None else (prob, y)
+    limits = certified_band(band_prob, band_y)
+    verify: dict[str, Any] | None = None
     if limits is not None:
-        band = {
+        verify = {
             "lower": limits[0],
             "upper": limits[1],
             "threshold": DEFAULT_THRESHOLD,
             "target_agreement": VERIFY_TARGET_AGREEMENT,
             "confidence": CONFIDENCE,
-            "calibration": band_performance(band_prob, y, *limits, DEFAULT_THRESHOLD),
+            "rows": len(band_y),
+            "calibration": band_performance(band_prob, band_y, *limits, DEFAULT_THRESHOLD),
         }
+    for point in points:
+        if point["threshold"] is not None and validation is not None and len(validation[1]):
+            point["validation"] = rates(*validation, point["threshold"])
     if test is not None and len(test[1]):
         test_prob, test_y, test_terms = test
         for point in points:
@@ -326,16 +402,12 @@ def calibrate(
                         term_scores(test_prob, test_terms), names, point["threshold"]
                     ),
                 }
-        if band is not None:
-            band["test"] = band_performance(
+        if verify is not None:
+            verify["test"] = band_performance(
                 test_prob if band_test is None else band_test,
                 test_y,
-                band["lower"],
-                band["upper"],
+                verify["lower"],
+                verify["upper"],
                 DEFAULT_THRESHOLD,
             )
-    return {
-        "calibration_size": len(y),
-        "operating_points": points,
-        "verification_band": band,
-    }
+    return {"operating_points": points, "verification_band": verify}

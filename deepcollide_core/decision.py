@@ -17,7 +17,15 @@ import numpy as np
 from deepcollide_core.errors import InvalidInput
 from deepcollide_core.manifest import OperatingPoint, VerificationBand
 
-__all__ = ["DEFAULT_THRESHOLD", "Answer", "ExactLabels", "collides", "decide", "threshold_for"]
+__all__ = [
+    "DEFAULT_THRESHOLD",
+    "Answer",
+    "ExactLabels",
+    "collides",
+    "decide",
+    "threshold_for",
+    "uncertified_terms",
+]
 
 DEFAULT_THRESHOLD = 0.5
 """The decision threshold when a request names none."""
@@ -41,6 +49,23 @@ def collides(probability: np.ndarray, threshold: float = DEFAULT_THRESHOLD) -> n
     return np.asarray(probability >= threshold)
 
 
+def _stored_point(points: Sequence[OperatingPoint], safety: float, model: str) -> OperatingPoint:
+    """The certified operating point of a safety level; `InvalidInput` for a level the model
+    did not store or could not certify, saying what would certify it."""
+    for point in points:
+        if abs(point.target_tpr - safety) < 1e-9:
+            if point.threshold is None:
+                raise InvalidInput(
+                    f"{model} cannot certify safety {safety}: its calibration split holds "
+                    f"{point.positives} colliding configurations, too few for a bound at 95 % "
+                    "joint confidence; "
+                    f"retrain with dataset.calibration ≥ {point.labels_to_certify}"
+                )
+            return point
+    stored = [point.target_tpr for point in points]
+    raise InvalidInput(f"safety {safety} is not a stored operating point; choose one of {stored}")
+
+
 def threshold_for(
     points: Sequence[OperatingPoint],
     safety: float | None,
@@ -55,17 +80,24 @@ def threshold_for(
         raise InvalidInput("give either safety or threshold, not both")
     if safety is None:
         return DEFAULT_THRESHOLD if threshold is None else threshold
-    for point in points:
-        if abs(point.target_tpr - safety) < 1e-9:
-            if point.threshold is None:
-                raise InvalidInput(
-                    f"{model} cannot certify safety {safety}: its calibration split holds "
-                    f"{point.positives} colliding configurations, too few for a 95 % bound; "
-                    f"retrain with dataset.calibration ≥ {point.labels_to_certify}"
-                )
-            return point.threshold
-    stored = [point.target_tpr for point in points]
-    raise InvalidInput(f"safety {safety} is not a stored operating point; choose one of {stored}")
+    stored = _stored_point(points, safety, model).threshold
+    assert stored is not None  # a point without one is refused
+    return stored
+
+
+def uncertified_terms(
+    points: Sequence[OperatingPoint],
+    safety: float,
+    term_names: Sequence[str],
+    model: str = "this model",
+) -> list[str]:
+    """The OR-terms a safety level answers without a certificate of their own (too rare in
+    its calibration rows): its overall bound covers them, no bound of theirs does. Every
+    term for a point stored before terms were certified; refusals as `threshold_for`'s."""
+    point = _stored_point(points, safety, model)
+    if point.terms_too_rare_to_certify is None:
+        return list(term_names)
+    return list(point.terms_too_rare_to_certify)
 
 
 def decide(

@@ -277,17 +277,22 @@ def term_top_up(
     terms: np.ndarray,
     counts_for: Callable[[np.ndarray], np.ndarray] | None = None,
     overall_positives: int = 0,
+    part: tuple[int, int] = (0, 1),
 ) -> TermTopUp | None:
     """More calibration rows for the OR-terms with fewer than `dataset.term_positives` of the
-    positives `terms` (the calibration split's per-term labels, the rows that count for
-    certification) holds, and for the overall certification while it has fewer than
-    `overall_positives` (a positive is a row with any term); none if every one has enough or
-    has none (a term never seen colliding is left too rare to certify). `counts_for(q)`:
-    which configurations count (the model's unproven ones, calibration.py); all if None.
+    positives `terms` (the per-term labels of the rows that count for certification) holds,
+    and for the overall certification while it has fewer than `overall_positives` (a positive
+    is a row with any term); none if every one has enough or has none (a term never seen
+    colliding is left too rare to certify). `counts_for(q)`: which configurations count (the
+    model's unproven ones, calibration.py); all if None.
 
     Fresh uniform rows of the calibration stream, after the split's own, are labelled (contacts
     only: certification needs the labels) one split-sized chunk at a time while one is short,
-    up to `TERM_TOP_UP_FACTOR` × the split; `term_positives` 0 turns it off. A short one's
+    up to `TERM_TOP_UP_FACTOR` × the split; `term_positives` 0 turns it off. `part` (j, k):
+    the chunks are dealt out in turn to k parts of the stream and this is part j, which labels
+    only its own chunks, at most its 1/k share of the cap, and looks only at its own rows
+    (`terms`, the split's rows of part j): the parts' rows, and what each labels, are
+    independent (termmargins.py fits on one part and certifies on another). A short one's
     counting positives in a chunk all join its certification. Which chunks count for it depends
     only on how many of its positives came before, never on the rows themselves, so its
     positives stay independent draws of the configurations where it collides: what its TPR is
@@ -300,26 +305,28 @@ def term_top_up(
     counts = np.concatenate([counting.sum(axis=0), [counting.any(axis=1).sum()]]).astype(np.int64)
     wants = np.append(np.full(counting.shape[1], wanted), overall_positives)
     chunk = max(size, PARALLEL_MIN_ROWS)
-    start, limit = size, size + TERM_TOP_UP_FACTOR * size
+    index, parts = part
+    limit = size + TERM_TOP_UP_FACTOR * size
+    labelled = 0
     kept: list[Dataset] = []
     joins: list[np.ndarray] = []
     with Labeler(scene, label_options(request)) as labeler:
-        while start < limit:
+        for start in range(size + index * chunk, limit, parts * chunk):
             short = (counts > 0) & (counts < wants)
             if not short.any():
                 break
-            part = labeler.rows(Rows.of(dataset, "calibration", start, min(start + chunk, limit)))
-            start += len(part)
-            positive: np.ndarray = part.terms == 1
+            rows = labeler.rows(Rows.of(dataset, "calibration", start, min(start + chunk, limit)))
+            labelled += len(rows)
+            positive: np.ndarray = rows.terms == 1
             joined = np.concatenate([positive, positive.any(axis=1, keepdims=True)], axis=1)
             joined &= short
             if counts_for is not None:
-                joined &= counts_for(part.q)[:, None]
+                joined &= counts_for(rows.q)[:, None]
             counts += joined.sum(axis=0)
             keep = np.asarray(joined.any(axis=1))
-            kept.append(part.rows(keep))
+            kept.append(rows.rows(keep))
             joins.append(joined[keep])
     if not kept:
         return None
     joined = np.concatenate(joins)
-    return TermTopUp(Dataset.concatenate(kept), joined[:, :-1], joined[:, -1], start - size)
+    return TermTopUp(Dataset.concatenate(kept), joined[:, :-1], joined[:, -1], labelled)

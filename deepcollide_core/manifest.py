@@ -78,12 +78,19 @@ class Sizes(Record):
 class OperatingPoint(Record):
     """A stored safety level: the highest threshold whose TPR is certified to reach
     `target_tpr` (calibration.py); None when the calibration split could not certify it, with
-    `labels_to_certify` saying how many calibration labels would."""
+    `labels_to_certify` saying how many calibration labels would. `confidence` is the joint
+    level of its overall and per-term bounds, `bound_confidence` each one's (stored since
+    the bounds are joint; older points state 95 % per bound). `terms_too_rare_to_certify`:
+    the OR-terms it answers without a certificate of their own (`decision.uncertified_terms`;
+    absent in points stored before terms were certified)."""
 
     target_tpr: float
     threshold: float | None
     positives: int | None = None
     labels_to_certify: int | None = None
+    confidence: float | None = None
+    bound_confidence: float | None = None
+    terms_too_rare_to_certify: list[str] | None = None
 
 
 class VerificationBand(Record):
@@ -138,6 +145,10 @@ class Evaluation(Record):
     term_margins_m: dict[str, float] | None = None
     """A links model's clearance margin per OR-term, chosen on the calibration rows
     (`termmargins.fit_term_margins`); terms not named have none."""
+    certification: dict[str, Any] | None = None
+    """What the operating points are certified on (`pipeline.evaluate`): distribution, pass
+    and dtype, the joint and per-bound confidence, the rows of the fit and certify parts of
+    the calibration stream; absent in manifests stored before margins and bounds were split."""
     operating_points: list[OperatingPoint] = []
     verification_band: VerificationBand | None = None
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import platform
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -21,7 +22,13 @@ import torch
 
 import deepcollide_core
 from deepcollide_core.budget import train_with_budget
-from deepcollide_core.calibration import OVERALL_POSITIVES, calibrate
+from deepcollide_core.calibration import (
+    CERTIFIED_DTYPE,
+    CONFIDENCE,
+    OVERALL_POSITIVES,
+    bound_confidence,
+    calibrate,
+)
 from deepcollide_core.clearance import world_factory
 from deepcollide_core.dataset import Dataset
 from deepcollide_core.decision import collides
@@ -45,7 +52,12 @@ from deepcollide_core.sampling import Split
 from deepcollide_core.scene import Scene
 from deepcollide_core.simulation import CollisionWorld
 from deepcollide_core.spec import TrainingRequest, resolve_scene
-from deepcollide_core.termmargins import fit_term_margins, proven_colliding_rows
+from deepcollide_core.termmargins import (
+    FittedMargins,
+    calibration_parts,
+    fit_term_margins,
+    proven_colliding_rows,
+)
 from deepcollide_core.training import fit_model
 from deepcollide_core.training.context import FitContext
 from deepcollide_core.uploads import splits
@@ -55,6 +67,7 @@ CLEARANCE_LOGIT_KINDS = frozenset({"deepcollide-links", "spheres"})
 
 __all__ = [
     "CLEARANCE_LOGIT_KINDS",
+    "CalibrationParts",
     "PYBULLET_TIMING_ROWS",
     "Scored",
     "evaluate",
@@ -116,11 +129,46 @@ def _finite_or_none(value: float) -> float | None:
     return value if math.isfinite(value) else None
 
 
-def _scored(model: torch.nn.Module, data: Dataset | None) -> Scored | None:
+@dataclass(frozen=True)
+class CalibrationParts:
+    """The calibration stream as certification uses it (`termmargins.calibration_parts`): the
+    term margins fitted on `fit` and its own top-up rows, the operating points certified on
+    `certify` and its own, the verify band (default answers, which no margin changes) on the
+    whole `split`; `distribution` says what the rows were drawn from."""
+
+    split: Dataset
+    certify: Dataset
+    certify_top_up: TermTopUp | None
+    fit: Dataset | None
+    fit_top_up: TermTopUp | None
+    distribution: str
+
+
+def _scored(module: torch.nn.Module, data: Dataset | None) -> Scored | None:
     """(probabilities, labels, per-term labels) of a split, or None for an empty one."""
     if data is None or not len(data):
         return None
-    return predict_proba(model, data.q, device="cpu"), data.y, data.terms
+    return predict_proba(module, data.q, device="cpu"), data.y, data.terms
+
+
+def _certification(parts: CalibrationParts | None, terms: int) -> dict[str, Any]:
+    """The manifest's account of what the operating points are certified on."""
+
+    def rows(data: Dataset | None, top_up: TermTopUp | None) -> dict[str, int] | None:
+        if data is None:
+            return None
+        return {"rows": len(data), "top_up_rows": top_up.labelled if top_up else 0}
+
+    return {
+        "distribution": parts.distribution if parts else None,
+        "pass": "served (fastpath.serving_module, with the term margins), on the CPU",
+        "dtype": CERTIFIED_DTYPE,
+        "confidence": CONFIDENCE,
+        "bound_confidence": bound_confidence(terms),
+        "bounds": terms + 1,
+        "certify": rows(parts.certify, parts.certify_top_up) if parts else None,
+        "fit": rows(parts.fit, parts.fit_top_up) if parts else None,
+    }
 
 
 def evaluate(
@@ -129,52 +177,73 @@ def evaluate(
     validation: Dataset,
     pybullet_seconds: float | None,
     train_seconds: float,
-    calibration: Dataset | None = None,
-    top_up: TermTopUp | None = None,
+    calibration: CalibrationParts | None = None,
+    fitted: FittedMargins | None = None,
 ) -> dict[str, Any]:
     """The `evaluation` block of `GET /models/{id}/metrics` (README, HTTP contract), plus operating
     points and timings.
 
-    Thresholds and the verify band are certified on `calibration` (calibration.py; without
-    one nothing is certified and each point says how many labels would certify it), rare
-    terms also on their `top_up` positives, the thresholds on the rows the model does not
-    prove colliding; `test` is only scored. The operating points are
-    certified and scored as the safety levels answer (`with_term_margins`), the rest as the
-    model answers by default.
+    Thresholds are certified on the certify part of `calibration` and its top-up rows
+    (calibration.py; without one nothing is certified and each point says how many labels
+    would certify it), the rows the model does not prove colliding, the verify band on the
+    whole split; `fitted`: the term margins, fitted on the other part; `test` and
+    `validation` are only scored. Every figure is scored by the pass that serves, in
+    `CERTIFIED_DTYPE`: the operating points as the safety levels answer (with the term
+    margins), the rest as the model answers by default.
     """
-    val_probabilities = predict_proba(model, validation.q, device="cpu")
+    plain = serving_module(model, CERTIFIED_DTYPE)
+    at_safety = plain
+    if with_term_margins(model) is not model:
+        at_safety = serving_module(model, CERTIFIED_DTYPE, margins=True)
+    val_probabilities = predict_proba(plain, validation.q, device="cpu")
     val_matrix = confusion(validation.y, collides(val_probabilities))
+    names = validation.term_names
     evaluation: dict[str, Any] = {
         "validation_accuracy": _finite_or_none(val_matrix.accuracy),
         "validation_size": len(validation),
         "train_seconds": train_seconds,
         "pybullet_seconds_per_config": pybullet_seconds,
+        "calibration_size": len(calibration.split) if calibration else 0,
+        "certification": _certification(calibration, len(names)),
     }
-    empty = np.zeros(0, dtype=np.float32), np.zeros(0, dtype=np.uint8)
-    at_safety = with_term_margins(model)
-    scored_calibration = _scored(at_safety, calibration) or (
-        *empty,
-        np.zeros((0, len(validation.term_names)), dtype=np.uint8),
+    certify = calibration.certify if calibration else None
+    scored_certify = _scored(at_safety, certify) or (
+        np.zeros(0, dtype=np.float32),
+        np.zeros(0, dtype=np.uint8),
+        np.zeros((0, len(names)), dtype=np.uint8),
     )
+    top_up = calibration.certify_top_up if calibration else None
     extra = None
     if top_up is not None:
-        prob = predict_proba(at_safety, top_up.rows.q, device="cpu")
-        extra = prob, top_up.joins, top_up.overall
-        evaluation["term_top_up_rows"] = top_up.labelled
+        extra = predict_proba(at_safety, top_up.rows.q, device="cpu"), top_up.joins, top_up.overall
+    if calibration is not None and (top_up or calibration.fit_top_up):
+        top_ups = (top_up, calibration.fit_top_up)
+        evaluation["term_top_up_rows"] = sum(t.labelled for t in top_ups if t is not None)
     proven = (
-        proven_colliding_rows(model, calibration.q) if calibration else np.zeros(0, dtype=bool),
+        proven_colliding_rows(model, certify.q) if certify else np.zeros(0, dtype=bool),
         proven_colliding_rows(model, test.q) if test else None,
     )
-    test_at_safety = _scored(at_safety, test)
-    scored_test, default = test_at_safety, None
-    if at_safety is not model:
-        scored_test = _scored(model, test)
-        default = (
-            predict_proba(model, calibration.q, device="cpu") if calibration else empty[0],
-            None if scored_test is None else scored_test[0],
-        )
+    differs = at_safety is not plain
+    band, band_test = None, None
+    if calibration is not None and (differs or calibration.certify is not calibration.split):
+        band = predict_proba(plain, calibration.split.q, device="cpu"), calibration.split.y
+    scored_test = _scored(plain, test)
+    test_at_safety = _scored(at_safety, test) if differs else scored_test
+    if differs and scored_test is not None:
+        band_test = scored_test[0]
+    val_at_safety = predict_proba(at_safety, validation.q) if differs else val_probabilities
     evaluation.update(
-        calibrate(scored_calibration, validation.term_names, test_at_safety, extra, default, proven)
+        calibrate(
+            scored_certify,
+            names,
+            test_at_safety,
+            extra,
+            proven,
+            band=band,
+            band_test=band_test,
+            validation=(val_at_safety, validation.y),
+            fit=fitted.positives if fitted else None,
+        )
     )
     if model.kind in CLEARANCE_LOGIT_KINDS:  # their thresholds are clearance margins: say which
         for point in evaluation["operating_points"]:
@@ -280,20 +349,16 @@ def run_training(
         test = labelled.get("test")
         calibration = labelled.get("calibration")
     _report(progress, "evaluating", 0.0)
-    top_up = None if calibration is None else _top_up(request, scene, fit.model, calibration)
-    margins = fit_term_margins(fit.model, calibration, top_up)
+    parts = None
+    if calibration is not None and len(calibration):
+        parts = _calibration_parts(request, scene, fit.model, calibration)
+    fitted = fit_term_margins(fit.model, parts.fit, parts.fit_top_up) if parts else None
     evaluation = evaluate(
-        fit.model,
-        test,
-        validation,
-        pybullet_seconds,
-        fit.train_seconds,
-        calibration=calibration,
-        top_up=top_up,
+        fit.model, test, validation, pybullet_seconds, fit.train_seconds, parts, fitted
     )
     evaluation["train_size"] = len(train)
-    if margins is not None:
-        evaluation["term_margins_m"] = margins
+    if fitted is not None:
+        evaluation["term_margins_m"] = fitted.margins
     _report(progress, "publishing", 0.97)
     tensors, architecture = export_model(fit.model)
     manifest = Manifest(
@@ -323,19 +388,46 @@ def run_training(
     return model_id
 
 
-def _top_up(
+def _calibration_parts(
     request: TrainingRequest, scene: Scene, model: CollisionModel, calibration: Dataset
+) -> CalibrationParts:
+    """The split cut into its fit and certify parts (`termmargins.calibration_parts`), each
+    topped up from its own chunks of the calibration stream (`labeling.term_top_up` parts)."""
+    fit, certify = calibration_parts(model, calibration)
+    parts = [certify] if fit is None else [fit, certify]
+    top_ups = [
+        _top_up(request, scene, model, rows, (index, len(parts)))
+        for index, rows in enumerate(parts)
+    ]
+    uploaded = request.dataset.source is not None
+    return CalibrationParts(
+        split=calibration,
+        certify=certify,
+        certify_top_up=top_ups[-1],
+        fit=fit,
+        fit_top_up=top_ups[0] if fit is not None else None,
+        distribution="the uploaded dataset's own rows" if uploaded else "uniform",
+    )
+
+
+def _top_up(
+    request: TrainingRequest,
+    scene: Scene,
+    model: CollisionModel,
+    rows: Dataset,
+    part: tuple[int, int],
 ) -> TermTopUp | None:
-    """The top-up rows of the rare terms and of the overall certification
-    (`labeling.term_top_up`), counting, as calibration.py certifies, only the configurations
-    the model does not prove colliding."""
-    unproven = ~proven_colliding_rows(model, calibration.q)
+    """The top-up rows of one part of the calibration stream for its rare terms and its
+    overall certification (`labeling.term_top_up`), counting, as calibration.py certifies,
+    only the configurations the model does not prove colliding."""
+    unproven = ~proven_colliding_rows(model, rows.q)
     return term_top_up(
         request,
         scene,
-        calibration.terms & unproven[:, None],
+        rows.terms & unproven[:, None],
         lambda q: ~proven_colliding_rows(model, q),
         OVERALL_POSITIVES,
+        part,
     )
 
 

@@ -1,4 +1,4 @@
-"""Clearance margins per OR-term for `deepcollide-links`, chosen on the calibration rows.
+"""Clearance margins per OR-term for `deepcollide-links`, chosen on half the calibration rows.
 
 Every operating point certifies each OR-term (each arm against the obstacles, each pair of
 arms) for `calibration.TERM_TPR_TARGET` on its own positives. With one threshold for all, the
@@ -8,22 +8,33 @@ model call 9 mm of clearance a collision, and the free-space rate at the 99.5 % 
 85 %. The links model scores each pair on its own, so a term can carry its own margin: a term
 whose certification needs more than the overall bound at `MARGIN_BASE_TARGET` gets the
 difference (`LinksConfig.term_margins`), on its pairs only, and only at the safety levels
-(`models.links.with_term_margins`): the default answer keeps its accuracy. The safety levels'
-answers are then calibrated as any model's (calibration.py), on the same rows, so every stored
-bound is that of the answers a safety request gets. (The 9 mm, 85 % case: seed 2 of the
-paper's scenes, README "For motion planners".) Rows the model proves colliding
-(`proven_colliding_rows`) are caught at every margin, so, as in calibration.py, margins are
-chosen on the others.
+(`models.links.with_term_margins`): the default answer keeps its accuracy. (The 9 mm, 85 %
+case: seed 2 of the paper's scenes, README "For motion planners".)
+
+Margins chosen on the rows they are then certified on would make the bound optimistic, so
+the calibration stream is cut in two by position (`calibration_parts`): the margins are fitted
+on the first half of the split and its own top-up rows, and the safety levels' answers are
+certified, as any model's (calibration.py), on the second half and its own top-up rows, which
+chose nothing. Each half's top-up looks only at its own rows (`labeling.term_top_up` parts),
+so the halves, and the margins and the certificate, are independent. Rows the model proves
+colliding (`proven_colliding_rows`) are caught at every margin, so, as in calibration.py,
+margins are chosen on the others.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 
-from deepcollide_core.calibration import CONFIDENCE, TERM_TPR_TARGET, certified_threshold
+from deepcollide_core.calibration import (
+    CONFIDENCE,
+    TERM_TPR_TARGET,
+    FitPositives,
+    certified_threshold,
+)
 from deepcollide_core.dataset import Dataset
 from deepcollide_core.evaluation import predict_rows
 from deepcollide_core.labeling import TermTopUp
@@ -32,6 +43,8 @@ from deepcollide_core.models.links import LinksHead
 
 __all__ = [
     "MARGIN_BASE_TARGET",
+    "FittedMargins",
+    "calibration_parts",
     "certified_margin",
     "choose_term_margins",
     "fit_term_margins",
@@ -41,6 +54,27 @@ __all__ = [
 MARGIN_BASE_TARGET = 0.995
 """The overall safety level whose certified margin a term's own margin is added to: the
 operating point a planner asks for by default sees each term at exactly what it needs."""
+
+
+@dataclass(frozen=True)
+class FittedMargins:
+    """The margins set on a links model (term name → metres) and the positives they were
+    fitted on."""
+
+    margins: dict[str, float]
+    positives: FitPositives
+
+
+def calibration_parts(
+    model: CollisionModel, calibration: Dataset
+) -> tuple[Dataset | None, Dataset]:
+    """(rows the term margins are fitted on, rows the safety levels are certified on): the
+    two halves of the split for a links model, none and all of it for a model without
+    margins. Cut by position, never by label or score, so the halves are independent draws."""
+    if not isinstance(model.head, LinksHead):
+        return None, calibration
+    half = len(calibration) // 2
+    return calibration.rows(slice(0, half)), calibration.rows(slice(half, None))
 
 
 def certified_margin(
@@ -94,13 +128,13 @@ def proven_colliding_rows(model: CollisionModel, q: np.ndarray) -> np.ndarray:
 
 
 def fit_term_margins(
-    model: CollisionModel, calibration: Dataset | None, top_up: TermTopUp | None
-) -> dict[str, float] | None:
-    """Choose the term margins of a links model on the calibration split (and its top-up
-    positives), leaving out the rows it proves colliding, and set them on it; None for
-    other kinds or without a calibration split."""
+    model: CollisionModel, fit: Dataset | None, top_up: TermTopUp | None
+) -> FittedMargins | None:
+    """Choose the term margins of a links model on the fit rows of the calibration stream
+    (`calibration_parts`, and their top-up positives), leaving out the rows it proves
+    colliding, and set them on it; None for other kinds or without fit rows."""
     head = model.head
-    if not isinstance(head, LinksHead) or calibration is None or not len(calibration):
+    if not isinstance(head, LinksHead) or fit is None or not len(fit):
         return None
 
     def term_clearance(q: np.ndarray) -> np.ndarray:
@@ -109,11 +143,11 @@ def fit_term_margins(
 
         return predict_rows(model, output, q).reshape(len(q), len(head.term_names))
 
-    own = term_clearance(calibration.q)
-    unproven = ~proven_colliding_rows(model, calibration.q)
-    columns = [calibration.term_names.index(name) for name in head.term_names]
-    rows = [own[(calibration.terms[:, column] == 1) & unproven] for column in columns]
-    overall = own[(calibration.y == 1) & unproven].min(axis=1)
+    own = term_clearance(fit.q)
+    unproven = ~proven_colliding_rows(model, fit.q)
+    columns = [fit.term_names.index(name) for name in head.term_names]
+    rows = [own[(fit.terms[:, column] == 1) & unproven] for column in columns]
+    overall = own[(fit.y == 1) & unproven].min(axis=1)
     if top_up is not None:
         extra = term_clearance(top_up.rows.q)
         rows = [
@@ -123,4 +157,5 @@ def fit_term_margins(
         overall = np.concatenate([overall, extra[top_up.overall].min(axis=1)])
     margins = choose_term_margins(overall, rows, head.term_names)
     head.set_term_margins(margins)
-    return margins
+    counts = {name: len(positives) for name, positives in zip(head.term_names, rows, strict=True)}
+    return FittedMargins(margins, FitPositives(len(overall), counts))

@@ -8,6 +8,7 @@ from deepcollide_core.calibration import (
     CONFIDENCE,
     TERM_TPR_TARGET,
     band_performance,
+    bound_confidence,
     calibrate,
     certified_band,
     certified_threshold,
@@ -58,7 +59,8 @@ def test_operating_point_refuses_what_it_cannot_certify() -> None:
     terms = y[:, None].copy()
     point = operating_point(prob, y, terms, ["arm0-env"], 0.999)
     assert point["threshold"] is None
-    assert point["labels_to_certify"] == labels_to_certify(0.999, float(y.mean()))
+    needed = labels_to_certify(0.999, float(y.mean()), bound_confidence(1))
+    assert point["labels_to_certify"] == needed
 
 
 def test_operating_point_also_holds_for_every_certifiable_term() -> None:
@@ -135,10 +137,11 @@ def test_each_term_is_certified_for_the_term_target_not_the_overall_one() -> Non
     prob = np.clip(0.3 + 0.6 * y + rng.normal(0, 0.05, n), 0, 1)
     prob[-1_000:] = np.clip(rng.normal(0.75, 0.1, 1_000), 0, 1)
     point = operating_point(prob, y, terms, ["arm0-env", "arm0-arm1"], 0.995)
+    level = bound_confidence(2)
     hard = prob[terms[:, 1] == 1]
-    at_term_target = certified_threshold(hard, np.ones(1_000, bool), TERM_TPR_TARGET)
-    at_overall_target = certified_threshold(hard, np.ones(1_000, bool), 0.995)
-    overall = certified_threshold(prob, y == 1, 0.995)
+    at_term_target = certified_threshold(hard, np.ones(1_000, bool), TERM_TPR_TARGET, level)
+    at_overall_target = certified_threshold(hard, np.ones(1_000, bool), 0.995, level)
+    overall = certified_threshold(prob, y == 1, 0.995, level)
     assert at_term_target is not None and at_overall_target is not None and overall is not None
     assert point["term_target_tpr"] == TERM_TPR_TARGET < 0.995
     assert at_overall_target < at_term_target < overall  # the term binds, at its own target
@@ -211,7 +214,6 @@ def test_calibrate_reports_test_once() -> None:
         ["arm0-env"],
         (prob[20_000:], y[20_000:], terms[20_000:]),
     )
-    assert result["calibration_size"] == 20_000
     assert {"tpr", "tnr", "terms"} <= set(result["operating_points"][0]["test"])
     assert {"agreement", "fraction_verified"} <= set(result["verification_band"]["test"])
 
@@ -253,3 +255,88 @@ def test_guarantee_holds_for_a_trained_model_on_a_real_scene(tiny_predictor: Pre
         assert threshold is not None
         failures += float((fresh_prob[fresh_y == 1] >= threshold).mean()) < target
     assert failures / draws <= 0.05 + 0.05
+
+
+def _three_terms(
+    rng: np.random.Generator, n: int, hard: bool = False
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(prob, y, terms) of n rows with three OR-terms of known score laws: a row's score is
+    the highest of its positive terms' (an OR), arm0-arm1 rare; `hard`: arm1-env rarer and
+    scored so low that its own certification sets the threshold."""
+    rate, law = ([0.3, 0.03, 0.01], (2, 1)) if hard else ([0.3, 0.2, 0.01], (6, 1))
+    terms = (rng.random((n, 3)) < rate).astype(np.uint8)
+    own = np.stack([rng.beta(8, 1, n), rng.beta(*law, n), rng.beta(3, 1, n)], axis=1)
+    free = rng.beta(1.2, 5, n)
+    prob = np.where(terms.any(axis=1), (own * terms).max(axis=1), free)
+    return prob, terms.max(axis=1), terms
+
+
+NAMES_3 = ["arm0-env", "arm1-env", "arm0-arm1"]
+
+
+def test_a_level_states_one_joint_confidence_over_all_its_bounds() -> None:
+    """Overall and per-term bounds each at 1 − 0.05/(1 + T), T the scene's terms, all of them
+    (a term too rare to certify spends its share unused): jointly 95 %."""
+    assert bound_confidence(0) == CONFIDENCE
+    assert bound_confidence(6) == pytest.approx(1 - 0.05 / 7)
+    prob, y, terms = _three_terms(np.random.default_rng(11), 20_000)
+    point = operating_point(prob, y, terms, NAMES_3, 0.995)
+    level = bound_confidence(3)
+    assert (point["confidence"], point["bounds"]) == (CONFIDENCE, 4)
+    assert point["bound_confidence"] == pytest.approx(level)
+    thresholds = [certified_threshold(prob, y == 1, 0.995, level)]
+    for t in range(2):
+        positives = np.ones(int(terms[:, t].sum()), bool)
+        thresholds.append(certified_threshold(prob[terms[:, t] == 1], positives, 0.99, level))
+    assert None not in thresholds and point["threshold"] == min(thresholds)  # type: ignore[type-var]
+    assert point["terms_too_rare_to_certify"] == ["arm0-arm1"]  # ~200 positives
+    assert point["calibration"]["terms"]["arm0-arm1"]["tpr_lower_bound"] is None
+    assert certified_threshold(prob, y == 1, 0.995) != thresholds[0]  # not the 95 % one
+
+
+def test_every_stored_bound_holds_at_the_stored_threshold() -> None:
+    """The stored threshold is the lowest of the overall and term thresholds; each stored
+    bound is that of its own order statistic (reaching its target) and never above what the
+    stored threshold's own count on those positives would give."""
+    prob, y, terms = _three_terms(np.random.default_rng(12), 20_000, hard=True)
+    point = operating_point(prob, y, terms, NAMES_3, 0.995)
+    level, threshold = point["bound_confidence"], point["threshold"]
+    overall = certified_threshold(prob, y == 1, 0.995, level)
+    assert overall is not None and threshold < overall  # a term binds: the case that matters
+    caught = int((prob[y == 1] >= threshold).sum())
+    assert 0.995 <= point["tpr_lower_bound"] <= lower_bound(caught, int(y.sum()), level)
+    for t, name in enumerate(NAMES_3[:2]):
+        own = prob[terms[:, t] == 1]
+        stored = point["calibration"]["terms"][name]["tpr_lower_bound"]
+        caught = int((own >= threshold).sum())
+        assert TERM_TPR_TARGET <= stored <= lower_bound(caught, len(own), level)
+
+
+def test_the_joint_statement_holds_in_95_percent_of_draws() -> None:
+    """Over 300 calibration draws from score laws whose TPRs are known (from 2 000 000 rows of
+    their own), a draw fails when the TPR at its stored threshold falls below any bound it
+    stored, overall or per term: at most 5 % of draws may (+ binomial slack)."""
+    rng = np.random.default_rng(13)
+    truth, truth_y, truth_terms = _three_terms(rng, 2_000_000)
+    laws = [np.sort(truth[truth_y == 1])] + [
+        np.sort(truth[truth_terms[:, t] == 1]) for t in range(3)
+    ]
+
+    def true_tpr(law: np.ndarray, threshold: float) -> float:
+        return 1.0 - np.searchsorted(law, threshold, "left") / len(law)
+
+    failures = 0
+    draws = 300
+    for _ in range(draws):
+        prob, y, terms = _three_terms(rng, 8_000)
+        point = operating_point(prob, y, terms, NAMES_3, 0.99)
+        assert point["threshold"] is not None
+        bounds = [point["tpr_lower_bound"]] + [
+            point["calibration"]["terms"][name]["tpr_lower_bound"] for name in NAMES_3
+        ]
+        failures += any(
+            bound is not None and true_tpr(law, point["threshold"]) < bound
+            for law, bound in zip(laws, bounds, strict=True)
+        )
+    # binomial slack: with p = 0.05, 300 draws exceed 24 failures with probability < 1 %
+    assert failures / draws <= 0.05 + 0.03

@@ -108,3 +108,31 @@ def test_term_top_up_counts_only_the_configurations_that_count() -> None:
     joined = both.rows.rows(both.overall)
     assert (joined.y == 1).all() and counts_for(joined.q).all()
     assert overall + len(joined) >= wanted or both.labelled == TERM_TOP_UP_FACTOR * 1000
+
+
+def test_the_parts_of_a_top_up_label_disjoint_rows_within_their_share() -> None:
+    """Two parts of the calibration stream (term margins fitted on one, certified on the
+    other) label different chunks after the split, each at most half the cap, and each
+    counts only its own positives: what one labels does not depend on the other's rows."""
+    dataset = {"train": 10, "test": 0, "calibration": 1000, "term_positives": 400}
+    request = TrainingRequest.model_validate(
+        {"scene": two_arm_scene().model_dump(), "dataset": dataset}
+    )
+    scene = resolve_scene(request.scene)
+    with Labeler(scene, label_options(request), workers=1) as labeler:
+        split = labeler.rows(Rows.of(request.dataset, "calibration", 0, 1000))
+    halves = split.rows(slice(0, 500)), split.rows(slice(500, None))
+    parts = []
+    for index, half in enumerate(halves):
+        part = term_top_up(request, scene, half.terms, part=(index, 2))
+        assert part is not None
+        parts.append(part)
+    seen = [{row.tobytes() for row in part.rows.q} for part in parts]
+    assert not seen[0] & seen[1] and not seen[0] & {row.tobytes() for row in split.q}
+    for part, half in zip(parts, halves, strict=True):
+        assert 0 < part.labelled <= TERM_TOP_UP_FACTOR * 1000 // 2
+        reached = half.terms.sum(axis=0) + part.joins.sum(axis=0)
+        short = (half.terms.sum(axis=0) > 0) & (half.terms.sum(axis=0) < 400)
+        assert ((reached >= 400) | ~short).all() or part.labelled == TERM_TOP_UP_FACTOR * 500
+    alone = term_top_up(request, scene, halves[1].terms, part=(1, 2))
+    assert alone is not None and np.array_equal(alone.rows.q, parts[1].rows.q)  # on its own

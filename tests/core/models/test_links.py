@@ -41,7 +41,7 @@ from deepcollide_core.scene import resolve_urdf
 from deepcollide_core.segments import SegmentAnswer, interpolate, summarise
 from deepcollide_core.simulation import CollisionWorld
 from deepcollide_core.spec import DatasetSpec, TrainingRequest
-from deepcollide_core.termmargins import proven_colliding_rows
+from deepcollide_core.termmargins import calibration_parts, proven_colliding_rows
 from deepcollide_core.training.links import focus
 from tests.helpers import two_arm_scene
 
@@ -425,16 +425,16 @@ def test_operating_points_say_their_clearance_margin(trained: tuple[Registry, st
 def test_operating_points_are_certified_on_the_unproven_positives(
     trained: tuple[Registry, str],
 ) -> None:
-    """The calibration split's proved collisions are truly colliding (the inner coverings lie
+    """The certify half's proved collisions are truly colliding (the inner coverings lie
     inside the collision shapes) and none of them counts toward a point's bound."""
     registry, model_id = trained
     model, manifest, _ = _uniform_rows(registry, model_id, seed=0)
-    calibration = _calibration_split(registry, manifest)
+    _, calibration = calibration_parts(model, _calibration_split(registry, manifest))
     proven = proven_colliding_rows(model, calibration.q)
     assert proven.any() and (calibration.y[proven] == 1).all()
     unproven = int(((calibration.y == 1) & ~proven).sum())
     assert unproven < OVERALL_POSITIVES  # so the overall bound was topped up
-    topped_up = manifest.evaluation.term_top_up_rows
+    topped_up = (manifest.evaluation.certification or {})["certify"]["top_up_rows"]
     points = [p for p in manifest.evaluation.operating_points if p.threshold is not None]
     assert points
     for point in points:
@@ -465,9 +465,10 @@ def test_rare_terms_get_top_up_rows_and_are_certified(trained: tuple[Registry, s
     evaluation = manifest.evaluation
     assert evaluation.term_top_up_rows  # 4 000 calibration rows hold < 1 000 positives a term
     wanted = DatasetSpec().term_positives
-    capped = evaluation.term_top_up_rows == TERM_TOP_UP_FACTOR * 4000
     model, _, _ = _uniform_rows(registry, model_id, seed=0)
-    split = _calibration_split(registry, manifest)
+    _, split = calibration_parts(model, _calibration_split(registry, manifest))
+    certify = (evaluation.certification or {})["certify"]
+    capped = certify["top_up_rows"] == TERM_TOP_UP_FACTOR * len(split)  # its half of the cap
     own = (split.terms == 1) & ~proven_colliding_rows(model, split.q)[:, None]
     split_positives = dict(zip(split.term_names, own.sum(axis=0).tolist(), strict=True))
     for point in evaluation.operating_points:
@@ -477,7 +478,9 @@ def test_rare_terms_get_top_up_rows_and_are_certified(trained: tuple[Registry, s
         terms = extra["calibration"]["terms"]
         assert capped or all(term["positives"] >= wanted for term in terms.values())
         assert all(term["positives"] > split_positives[name] for name, term in terms.items())
-        certified = [name for name in terms if name not in extra["terms_too_rare_to_certify"]]
+        rare = point.terms_too_rare_to_certify
+        assert rare is not None
+        certified = [name for name in terms if name not in rare]
         assert certified  # topped-up terms certify on their own positives
         for name in certified:
             assert (
