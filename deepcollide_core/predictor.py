@@ -18,7 +18,14 @@ import numpy as np
 import torch
 from torch import nn
 
-from deepcollide_core.decision import DEFAULT_THRESHOLD, Answer, decide, threshold_for
+from deepcollide_core.calibration import CERTIFIED_DTYPE
+from deepcollide_core.decision import (
+    DEFAULT_THRESHOLD,
+    Answer,
+    decide,
+    threshold_for,
+    uncertified_terms,
+)
 from deepcollide_core.errors import IncompatibleModel, InvalidInput
 from deepcollide_core.evaluation import predict_proba
 from deepcollide_core.fastlinks import FastLinks
@@ -93,7 +100,9 @@ class Predictor:
         self.model = model.to(device).eval()  # eager float32: gradients, clearance
         self.module = self.inference_module(model, manifest, device)
         self.safety_module = self.module  # what the safety levels answer with: the model
-        if with_term_margins(model) is not model:  # ... less its term margins
+        certified = Predictor.serving_dtype(manifest, device) == CERTIFIED_DTYPE
+        if with_term_margins(model) is not model or not certified:  # ... less its margins,
+            # in the dtype the levels are certified in
             self.safety_module = self.inference_module(model, manifest, device, margins=True)
 
     @classmethod
@@ -111,8 +120,9 @@ class Predictor:
     ) -> nn.Module:
         """What answers queries: the model's serving path in its serving dtype, on `device`,
         run once per warm-up bucket size; with `margins`, the safety levels' (its term
-        margins). The one place a model is prepared for inference."""
-        dtype = Predictor.serving_dtype(manifest, device)
+        margins, in `CERTIFIED_DTYPE`, the dtype their certificate was computed in). The one
+        place a model is prepared for inference."""
+        dtype = CERTIFIED_DTYPE if margins else Predictor.serving_dtype(manifest, device)
         module = serving_module(model, dtype, margins).to(device)
         warm_up(module, manifest.dof, device)
         return module
@@ -139,6 +149,12 @@ class Predictor:
     def threshold_for(self, safety: float | None, threshold: float | None) -> float:
         """The decision threshold of a request: a stored safety level, a raw value, or 0.5."""
         return threshold_for(self.operating_points, safety, threshold, f"model {self.model_id}")
+
+    def uncertified_terms(self, safety: float) -> list[str]:
+        """The OR-terms safety level `safety` answers without a certificate of their own
+        (`decision.uncertified_terms`); `InvalidInput` for a level it cannot answer."""
+        names = self.manifest.term_names
+        return uncertified_terms(self.operating_points, safety, names, f"model {self.model_id}")
 
     def validate(self, q: Any) -> np.ndarray:
         """`q` as a float32 (n, dof) array, or `InvalidInput` saying what is wrong and where."""

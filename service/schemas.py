@@ -119,6 +119,10 @@ class PredictResponse(BaseModel):
     """Server time from body received to answer ready (excludes network and encoding)."""
     gradient: list[list[float]] | None = None
     """With `return_gradient`: d(collision logit)/dq, (n, dof), per radian."""
+    uncertified_terms: list[str] | None = None
+    """At a safety level, the OR-terms (an arm against the obstacles, a pair of arms) it
+    answers without a certificate of their own, covered only by the overall bound: empty when
+    every term is certified; null when no safety level was asked."""
 
 
 class SegmentsResponse(BaseModel):
@@ -134,6 +138,8 @@ class SegmentsResponse(BaseModel):
     """Of them, how many PyBullet re-checked (verify mode)."""
     threshold: float
     latency_ms: float
+    uncertified_terms: list[str] | None = None
+    """As `PredictResponse`'s: the OR-terms a safety level answers without a certificate."""
 
 
 class SceneCreated(BaseModel):

@@ -145,6 +145,12 @@ async def target(
     return predictor, device, threshold
 
 
+def _uncertified(predictor: Predictor, safety: float | None) -> list[str] | None:
+    """A response's `uncertified_terms`: None without a safety level (`target` has refused
+    the levels the model cannot answer)."""
+    return None if safety is None else predictor.uncertified_terms(safety)
+
+
 def _openapi(body: type[BaseModel], options: type[BaseModel], npy: str) -> dict[str, Any]:
     """Both body forms, and the `.npy` form's query parameters (one per option field)."""
     schema = options.model_json_schema()
@@ -227,6 +233,7 @@ async def predict(request: Request, state: StateDep) -> PredictResponse:
         verified=verified,
         latency_ms=round(latency_s * 1e3, 4),
         gradient=slopes,
+        uncertified_terms=_uncertified(predictor, options.safety),
     )
 
 
@@ -280,4 +287,5 @@ async def predict_segments(request: Request, state: StateDep) -> SegmentsRespons
         verified=answer.verified,
         threshold=answer.threshold,
         latency_ms=round(latency_s * 1e3, 4),
+        uncertified_terms=_uncertified(predictor, options.safety),
     )

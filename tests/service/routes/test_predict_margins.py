@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from fastapi.testclient import TestClient
 
 from deepcollide_core.pipeline import run_training
@@ -19,6 +20,7 @@ from tests.helpers import clone_model, serve, settings_for, two_arm_scene
 
 MARGINED = "m-000000000000a1a1"
 PLAIN = "m-000000000000a1a2"
+PLAIN_BF16 = "m-000000000000a1a3"
 MARGINS = {"arm0-arm1": 0.03, "arm0-env": 0.01}
 
 
@@ -79,9 +81,21 @@ def test_safety_requests_answer_with_the_term_margins(root: Path, http: TestClie
 
 
 def test_a_model_without_margins_answers_alike_at_every_level(root: Path) -> None:
-    target = clone_model(root, MARGINED, PLAIN)
-    manifest = json.loads((target / MANIFEST_FILE).read_text())
-    manifest["model_config"]["head"]["term_margins"] = {}
-    (target / MANIFEST_FILE).write_text(json.dumps(manifest))
+    """Alike in float32; a model served in bfloat16 answers its safety levels in the dtype
+    they were certified in."""
+    for model_id, dtype in ((PLAIN, "float32"), (PLAIN_BF16, "bfloat16")):
+        target = clone_model(root, MARGINED, model_id)
+        manifest = json.loads((target / MANIFEST_FILE).read_text())
+        manifest["model_config"]["head"]["term_margins"] = {}
+        manifest["evaluation"]["serving_dtype"]["dtype"] = dtype
+        (target / MANIFEST_FILE).write_text(json.dumps(manifest))
     predictor = Predictor.load(Registry(root), PLAIN)
     assert predictor.safety_module is predictor.module  # one serving path, not two
+    served_bf16 = Predictor.load(Registry(root), PLAIN_BF16)
+    assert served_bf16.safety_module is not served_bf16.module
+    assert {p.dtype for p in served_bf16.safety_module.parameters()} == {torch.float32}
+    assert torch.bfloat16 in {p.dtype for p in served_bf16.module.parameters()}
+    q = np.random.default_rng(4).uniform(predictor.lower, predictor.upper, (300, predictor.dof))
+    np.testing.assert_array_equal(
+        served_bf16.predict_proba(q, safety=True), predictor.predict_proba(q, safety=True)
+    )
