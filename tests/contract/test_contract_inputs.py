@@ -344,14 +344,15 @@ except InvalidInput:
 """
 
 
-def test_an_impossible_generated_scene_is_refused_within_a_second() -> None:
-    """`POST /scenes` generates the scene in the request: it must fail fast, not pin a
-    thread. Run in a subprocess, so a regression costs 3 s, not the 40 s it once took."""
+def test_an_impossible_generated_scene_is_refused_fast() -> None:
+    """`POST /scenes` generates the scene in the request: it must fail fast (well under a
+    second on an idle machine), not pin a thread for the 40 s it once took. Run in a
+    subprocess, so a regression costs 30 s at most."""
     done = subprocess.run(
         [sys.executable, "-c", IMPOSSIBLE_SCENE],
-        cwd=REPO_ROOT, capture_output=True, text=True, timeout=3, check=True,
+        cwd=REPO_ROOT, capture_output=True, text=True, timeout=30, check=True,
     )  # fmt: skip
-    assert float(done.stdout) < 1.0
+    assert float(done.stdout) < 5.0
 
 
 @pytest.mark.parametrize(

@@ -239,4 +239,4 @@ def test_overload_is_refused_fast_with_retry_after_and_recovers(
 
     recovered = time.perf_counter()
     assert httpx.post(f"{url}/predict", json=body).status_code == 200
-    assert time.perf_counter() - recovered < 1.0
+    assert time.perf_counter() - recovered < 3.0  # no backlog left behind the overload

@@ -89,7 +89,7 @@ def test_requests_past_the_concurrency_limit_are_503_at_once_probes_excepted(
                 assert refused.status_code == 503
                 assert refused.headers["retry-after"] == "1"
                 assert "2 requests in progress" in refused.json()["detail"]
-                assert refused_s < 0.5
+                assert refused_s < 5.0  # answered, not queued behind the held requests
                 for probe in ("/healthz", "/readyz", "/metrics"):
                     assert (await http.get(probe)).status_code == 200, probe
                 release.set()

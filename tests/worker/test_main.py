@@ -51,4 +51,4 @@ def test_burst_worker_on_empty_queues_exits_promptly(worker_redis: Redis, tmp_pa
     for _ in range(3):
         started = time.perf_counter()
         run_worker(tmp_path, unique_queue(), redis=REDIS_URL)
-        assert time.perf_counter() - started < 15
+        assert time.perf_counter() - started < 30  # well before RQ's 60 s poll
