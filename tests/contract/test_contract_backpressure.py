@@ -19,7 +19,7 @@ from rq import Queue
 from tests.fault.processes import registry_copy, service
 from tests.helpers import TinyModel, flushed_database, redis_url, tiny_request
 
-pytestmark = pytest.mark.timeout(180)
+pytestmark = [pytest.mark.timeout(180), pytest.mark.slow]
 
 BURST = 16
 CAP = 2

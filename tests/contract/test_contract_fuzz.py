@@ -33,7 +33,7 @@ from schemathesis.specs.openapi.schemas import OpenApiSchema
 from tests.fault.processes import ServiceProcess, registry_copy, service
 from tests.helpers import API_KEY, TinyModel, flushed_database, redis_url
 
-pytestmark = pytest.mark.timeout(300)
+pytestmark = [pytest.mark.timeout(300), pytest.mark.slow]
 
 EXAMPLES = int(os.environ.get("DEEPCOLLIDE_FUZZ_EXAMPLES", "25"))
 """Examples per operation and mode; 25 keeps the run near a minute on 2 cores (the reference

@@ -20,6 +20,8 @@ from service.client import DeepCollideClient
 from tests.fault.processes import service, worker
 from tests.helpers import flushed_database, redis_url
 
+pytestmark = pytest.mark.slow
+
 REDIS_URL = redis_url("e2e")
 QUEUE = "e2e"
 REQUEST = {

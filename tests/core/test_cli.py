@@ -44,6 +44,7 @@ def test_label_writes_a_dataset(tmp_path: Path) -> None:
     assert data.q.shape == (150, 7) and "µs per configuration" in result.output
 
 
+@pytest.mark.slow
 def test_train_evaluate_and_list(tmp_path: Path) -> None:
     request = tmp_path / "request.json"
     request.write_text(tiny_request().model_dump_json())

@@ -30,7 +30,7 @@ from deepcollide_core.registry import MANIFEST_FILE, WEIGHTS_FILE, Registry
 from tests.fault.processes import ServiceProcess, registry_copy, service
 from tests.helpers import REPO_ROOT, TinyModel, Unpickled, clone_model, stub_manifest
 
-pytestmark = pytest.mark.timeout(180)
+pytestmark = [pytest.mark.timeout(180), pytest.mark.slow]
 
 
 @pytest.fixture(scope="module")

@@ -28,7 +28,7 @@ from deepcollide_core.registry import MANIFEST_FILE, Registry
 from tests.fault.processes import WorkerProcess, service, worker
 from tests.helpers import flushed_database, redis_url, tiny_request, unique_queue
 
-pytestmark = pytest.mark.timeout(300)
+pytestmark = [pytest.mark.timeout(300), pytest.mark.slow]
 
 SUBMISSIONS = 10
 SEEDS = (61, 62)

@@ -32,6 +32,7 @@ def rss_mb() -> float:
     return psutil.Process().memory_info().rss / 1e6
 
 
+@pytest.mark.slow
 def test_labelling_many_configurations_keeps_memory_flat() -> None:
     scene = one_arm_scene()
     lower, upper = joint_limits(scene)

@@ -21,7 +21,7 @@ from deepcollide_core.registry import Registry
 from tests.fault.processes import redis_server, registry_copy, service, worker
 from tests.helpers import TinyModel, tiny_request
 
-pytestmark = pytest.mark.timeout(300)
+pytestmark = [pytest.mark.timeout(300), pytest.mark.slow]
 
 RUNNING = ("labeling", "training", "evaluating")
 

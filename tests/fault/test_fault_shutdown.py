@@ -24,7 +24,7 @@ from deepcollide_core.registry import Registry
 from tests.fault.processes import read_response, registry_copy, start_service
 from tests.helpers import TinyModel
 
-pytestmark = pytest.mark.timeout(180)
+pytestmark = [pytest.mark.timeout(180), pytest.mark.slow]
 
 CLIENTS = 16
 GRACE_S = 10

@@ -107,6 +107,7 @@ class Harness:
         registry.cleanup(timestamp=time.time() + 10_000)
 
 
+@pytest.mark.slow
 def test_horse_killed_with_a_retry_left_runs_again_and_finishes(
     redis: Redis, tmp_path: Path
 ) -> None:
@@ -135,6 +136,7 @@ def test_horse_killed_with_a_retry_left_runs_again_and_finishes(
     assert harness.info(job_id).status == "finished"
 
 
+@pytest.mark.slow
 def test_horse_killed_with_no_retry_left_fails_with_the_reason(
     redis: Redis, tmp_path: Path
 ) -> None:
@@ -153,6 +155,7 @@ def test_horse_killed_with_no_retry_left_fails_with_the_reason(
     assert harness.started_ids() == []
 
 
+@pytest.mark.slow
 def test_a_dead_worker_job_is_requeued_then_failed_never_stuck(
     redis: Redis, tmp_path: Path
 ) -> None:
@@ -193,6 +196,7 @@ def test_a_job_past_its_timeout_fails_with_job_timeout(redis: Redis, tmp_path: P
     assert info.error is not None and "JobTimeoutException" in info.error
 
 
+@pytest.mark.slow
 def test_one_sigterm_lets_the_job_finish_a_second_one_stops_it(
     redis: Redis, tmp_path: Path
 ) -> None:
@@ -226,6 +230,7 @@ def test_one_sigterm_lets_the_job_finish_a_second_one_stops_it(
     assert harness.started_ids() == []
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not SOAK, reason="needs ~75 s; set DEEPCOLLIDE_SOAK=1")
 @pytest.mark.timeout(300)
 def test_a_live_worker_recovers_a_dead_workers_job_by_itself(redis: Redis, tmp_path: Path) -> None:

@@ -23,7 +23,7 @@ from deepcollide_core.registry import Registry
 from tests.fault.processes import registry_copy, service
 from tests.helpers import API_KEY, TinyModel
 
-pytestmark = pytest.mark.timeout(240)
+pytestmark = [pytest.mark.timeout(240), pytest.mark.slow]
 
 CLIENTS = 8
 PHASE_S = 2.0

@@ -40,7 +40,7 @@ ANYIO_WORKER_THREADS = 40
 """AnyIO's default thread limiter: the most threads decoding and validating bodies at once
 (they stay a while after a burst), so the server's thread count is bounded by it."""
 
-pytestmark = pytest.mark.timeout(STEADY_S + 180)
+pytestmark = [pytest.mark.timeout(STEADY_S + 180), pytest.mark.slow]
 
 
 @dataclass(frozen=True)

@@ -103,6 +103,7 @@ def test_in_process_close_finishes_the_running_job_and_fails_the_queued(tmp_path
     assert backend.get(queued).error == "canceled: the service shut down"
 
 
+@pytest.mark.slow
 def test_rq_backend_submit_worker_finished(worker_redis: Redis, tmp_path: Path) -> None:
     queue = unique_queue()
     backend = RQJobBackend(REDIS_URL, queue, policy=NO_RETRY, registry_root=tmp_path)
@@ -131,6 +132,7 @@ def test_rq_backend_submit_worker_finished(worker_redis: Redis, tmp_path: Path) 
         backend.close()
 
 
+@pytest.mark.slow
 def test_rq_backend_follows_a_fan_out_to_its_final_job(worker_redis: Redis, tmp_path: Path) -> None:
     queue = unique_queue()
     backend = RQJobBackend(REDIS_URL, queue, policy=NO_RETRY)
@@ -234,6 +236,7 @@ def test_redis_down_is_queue_unavailable_within_a_second() -> None:
         backend.close()
 
 
+@pytest.mark.slow
 def test_gpu_worthy_jobs_go_to_the_gpu_queue_and_only_gpu_workers_take_them(
     worker_redis: Redis, tmp_path: Path
 ) -> None:

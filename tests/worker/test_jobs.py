@@ -27,6 +27,7 @@ pytestmark = pytest.mark.timeout(300)
 REDIS_URL = redis_url("worker")
 
 
+@pytest.mark.slow
 def test_burst_worker_trains_and_its_parent_stays_torch_free(
     worker_redis: Redis, tmp_path: Path
 ) -> None:
@@ -52,6 +53,7 @@ def test_burst_worker_trains_and_its_parent_stays_torch_free(
     assert probe.refresh() is None and probe.return_value() is False
 
 
+@pytest.mark.slow
 def test_large_request_fans_out_and_trains_the_same_model(
     worker_redis: Redis, tmp_path: Path
 ) -> None:

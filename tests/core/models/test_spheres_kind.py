@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
+
 from deepcollide_core.pipeline import run_training
 from deepcollide_core.registry import Registry
 from deepcollide_core.spec import TrainingRequest
@@ -20,6 +22,7 @@ def request(margin: float) -> TrainingRequest:
     )
 
 
+@pytest.mark.slow
 def test_margin_zero_misses_no_collision_and_the_fit_is_cached(tmp_path: Path) -> None:
     registry = Registry(tmp_path)
     exact = registry.get_manifest(run_training(request(0.0), registry)).evaluation

@@ -218,6 +218,7 @@ def test_export_import_round_trip_is_bitwise(
         import_model(tensors, bad_layout)
 
 
+@pytest.mark.slow
 def test_run_training_publishes_a_model_the_predictor_serves(tmp_path: Path) -> None:
     registry = Registry(tmp_path)
     req = request(0.7, 600, 100, epochs=2, hidden=16)

@@ -18,6 +18,8 @@ from deepcollide_core.registry import MANIFEST_FILE, Registry
 from deepcollide_core.spec import TrainingRequest
 from tests.helpers import clone_model, serve, settings_for, two_arm_scene
 
+pytestmark = pytest.mark.slow
+
 MARGINED = "m-000000000000a1a1"
 PLAIN = "m-000000000000a1a2"
 PLAIN_BF16 = "m-000000000000a1a3"

@@ -94,6 +94,7 @@ def sweep_redis() -> Iterator[Redis]:
         yield client
 
 
+@pytest.mark.slow
 def test_rq_sweep_runs_on_a_burst_worker(sweep_redis: Redis, tmp_path: Path) -> None:
     sweep = tiny_sweep(beta=[1.0])
     queue = unique_queue()
