@@ -7,12 +7,15 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from tests.fault.processes import clean_environment, registry_copy, service
 from tests.helpers import TinyModel
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
+@pytest.mark.slow
 def test_the_planning_example_plans_through_the_service(
     tiny_model: TinyModel, tmp_path: Path
 ) -> None:

@@ -138,6 +138,7 @@ def test_no_forbidden_import_statements(package: str) -> None:
     assert not violations, "\n".join(violations)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("package", sorted(FORBIDDEN))
 def test_importing_every_module_loads_nothing_forbidden(package: str) -> None:
     result = subprocess.run(

@@ -237,6 +237,7 @@ def test_certified_thresholds_hold_on_fresh_data_in_95_percent_of_draws() -> Non
     assert failures / draws <= 0.05 + 0.03
 
 
+@pytest.mark.slow
 def test_guarantee_holds_for_a_trained_model_on_a_real_scene(tiny_predictor: Predictor) -> None:
     """The issue's check: over 60 calibration draws of real PyBullet labels of a small scene,
     the share of certified thresholds whose TPR on fresh configurations falls below the

@@ -22,6 +22,8 @@ from deepcollide_core.spec import TrainingRequest
 from deepcollide_core.termmargins import calibration_parts
 from tests.helpers import two_arm_scene
 
+pytestmark = pytest.mark.slow
+
 TARGETS = (0.99, 0.995)
 """The stored levels this model certifies (0.999 needs more rows than a test labels)."""
 

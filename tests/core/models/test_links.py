@@ -45,6 +45,8 @@ from deepcollide_core.termmargins import calibration_parts, proven_colliding_row
 from deepcollide_core.training.links import focus
 from tests.helpers import two_arm_scene
 
+pytestmark = pytest.mark.slow
+
 KUKA = "kuka_iiwa/model.urdf"
 
 
