@@ -52,6 +52,12 @@ most 1 − `VERIFY_TARGET_AGREEMENT`, so that answers re-checked by PyBullet ins
 outside agree with PyBullet at the target rate, with confidence `CONFIDENCE` (a statement of
 its own, about the default answers, which no margin changes: certified on the whole split).
 
+Certified on uniform rows, each level also states what its threshold is certified for on the
+planner distribution (`planner_bounds`, `EDGE_RAD`): points along straight edges from free
+configurations, where near-contact points are common. The guarantee covers those two
+distributions, per configuration; not others, and for a model trained on uploaded labels only
+the random split of the user's own rows.
+
 Every figure is also reported on the test split, once, and on the validation split. The
 decision rule is `decision.collides`: collision iff probability ≥ threshold.
 """
@@ -71,6 +77,8 @@ from deepcollide_core.decision import DEFAULT_THRESHOLD, collides
 __all__ = [
     "CERTIFIED_DTYPE",
     "CONFIDENCE",
+    "EDGE_RAD",
+    "EDGE_RESOLUTION",
     "OVERALL_POSITIVES",
     "SAFETY_TARGETS",
     "TERM_TPR_TARGET",
@@ -85,6 +93,7 @@ __all__ = [
     "labels_to_certify",
     "lower_bound",
     "operating_point",
+    "planner_bounds",
     "rates",
     "term_scores",
     "unproven_tpr",
@@ -104,6 +113,12 @@ TERM_TPR_TARGET = 0.99
 point's own target): no arm, and no pair of arms, may be missed more than 1 % of the time."""
 VERIFY_TARGET_AGREEMENT = 0.9995
 """Agreement with PyBullet the verify band is certified for."""
+EDGE_RAD = 1.5
+"""The planner distribution (`planner_bounds`): points along straight edges from free uniform
+configurations toward targets this far (largest joint move, radians; clipped to the limits)."""
+EDGE_RESOLUTION = 0.05
+"""... checked at this joint step, as `check_segments` does by default: one point an edge,
+uniform over the edge's checked points (endpoints included)."""
 
 TermRows = tuple[np.ndarray, np.ndarray, np.ndarray]
 """(probabilities (m,), joins (m, T) bool, overall (m,) bool) of top-up rows: `joins[i, t]`
@@ -240,11 +255,13 @@ def operating_point(
     extra: TermRows | None = None,
     proven: np.ndarray | None = None,
     fit: FitPositives | None = None,
+    share: float = 1.0,
 ) -> dict[str, Any]:
     """One certified safety level on calibration rows (prob, y, per-term labels): `target`
     overall, `TERM_TPR_TARGET` (at most `target`) for each term, each on its positives and
     those `extra` adds to it, every bound on the positives not `proven` colliding, all 1 + T
-    of them together at `CONFIDENCE`. `fit`: the positives the margins were fitted on."""
+    of them together at `CONFIDENCE`. `fit`: the positives the margins were fitted on;
+    `share`: the part of the calibration split these rows are (for `labels_to_certify`)."""
     confidence = bound_confidence(len(names))
     unproven = np.ones(len(y), bool) if proven is None else ~np.asarray(proven, dtype=bool)
     certified = (y == 1) & unproven
@@ -260,7 +277,7 @@ def operating_point(
         "bounds": len(names) + 1,
         "positives": len(positives),
         "proven_positives": int(((y == 1) & ~unproven).sum()),
-        "labels_to_certify": labels_to_certify(target, rate, confidence),
+        "labels_to_certify": math.ceil(labels_to_certify(target, rate, confidence) / share),
     }
     if fit is not None:
         point["fit_positives"] = fit.overall
@@ -287,6 +304,46 @@ def operating_point(
                 scores, names, threshold, [None if t is None else t[1] for t in own], fit
             ),
         },
+    }
+
+
+def planner_bounds(
+    prob: np.ndarray,
+    y: np.ndarray,
+    terms: np.ndarray,
+    names: Sequence[str],
+    threshold: float,
+    target: float,
+    proven: np.ndarray | None = None,
+) -> dict[str, Any]:
+    """What a stored threshold, chosen on uniform rows, is certified for on rows of another
+    distribution (points along planner edges): the Clopper–Pearson TPR bound on its positives
+    not `proven` colliding, overall and per OR-term, each at `bound_confidence` so that all
+    hold together at `CONFIDENCE`. No threshold is chosen on these rows, so each bound holds
+    at the stored one as it stands; `reaches_target` says whether the overall bound reaches
+    `target`, `terms_below_target` which terms' bounds miss their target."""
+    confidence = bound_confidence(len(names))
+    unproven = np.ones(len(y), bool) if proven is None else ~np.asarray(proven, dtype=bool)
+    positives = prob[(y == 1) & unproven]
+    caught = int(collides(positives, threshold).sum())
+    bound = lower_bound(caught, len(positives), confidence)
+    scores = term_scores(prob[unproven], terms[unproven])
+    bounds = [lower_bound(int(collides(s, threshold).sum()), len(s), confidence) for s in scores]
+    term_target = min(target, TERM_TPR_TARGET)
+    return {
+        "rows": len(y),
+        "positives": len(positives),
+        "proven_positives": int(((y == 1) & ~unproven).sum()),
+        "confidence": CONFIDENCE,
+        "bound_confidence": confidence,
+        "tpr": caught / len(positives) if len(positives) else None,
+        "tpr_lower_bound": bound,
+        "tnr": rates(prob, y, threshold)["tnr"],
+        "reaches_target": bound >= target,
+        "terms_below_target": [
+            name for name, b in zip(names, bounds, strict=True) if b < term_target
+        ],
+        "terms": _term_rates(scores, names, threshold, bounds),
     }
 
 
@@ -357,6 +414,8 @@ def calibrate(
     band_test: np.ndarray | None = None,
     validation: tuple[np.ndarray, np.ndarray] | None = None,
     fit: FitPositives | None = None,
+    planner: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None] | None = None,
+    share: float = 1.0,
 ) -> dict[str, Any]:
     """Everything the manifest stores: the certified operating points and verify band, from
     (probabilities, labels, per-term labels) of the rows the points are certified on and the
@@ -366,11 +425,14 @@ def calibrate(
     mark them). `band`: (probabilities, labels) of the model's default answers on the rows the
     verify band is certified on, and `band_test` on the test rows, where they differ from the
     safety levels' (term margins); the band is about every answer, so it keeps proven rows.
-    `fit`: the positives the term margins were fitted on."""
+    `fit`: the positives the term margins were fitted on, on the rest of the split (`share`:
+    the part of it the points are certified on). `planner`: (probabilities, labels,
+    per-term labels, proven) of points along planner edges, each level's certificate there
+    (`planner_bounds`)."""
     prob, y, terms = calibration
     proven_calibration, proven_test = (None, None) if proven is None else proven
     points = [
-        operating_point(prob, y, terms, names, target, extra, proven_calibration, fit)
+        operating_point(prob, y, terms, names, target, extra, proven_calibration, fit, share)
         for target in SAFETY_TARGETS
     ]
     band_prob, band_y = band if band is not None else (prob, y)
@@ -387,8 +449,21 @@ def calibrate(
             "calibration": band_performance(band_prob, band_y, *limits, DEFAULT_THRESHOLD),
         }
     for point in points:
-        if point["threshold"] is not None and validation is not None and len(validation[1]):
+        if point["threshold"] is None:
+            continue
+        if validation is not None and len(validation[1]):
             point["validation"] = rates(*validation, point["threshold"])
+        if planner is not None and len(planner[1]):
+            edge_prob, edge_y, edge_terms, edge_proven = planner
+            point["planner_edges"] = planner_bounds(
+                edge_prob,
+                edge_y,
+                edge_terms,
+                names,
+                point["threshold"],
+                point["target_tpr"],
+                edge_proven,
+            )
     if test is not None and len(test[1]):
         test_prob, test_y, test_terms = test
         for point in points:

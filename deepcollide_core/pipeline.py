@@ -25,6 +25,8 @@ from deepcollide_core.budget import train_with_budget
 from deepcollide_core.calibration import (
     CERTIFIED_DTYPE,
     CONFIDENCE,
+    EDGE_RAD,
+    EDGE_RESOLUTION,
     OVERALL_POSITIVES,
     bound_confidence,
     calibrate,
@@ -50,6 +52,7 @@ from deepcollide_core.progress import STAGE_SPANS, ProgressCallback, Stage
 from deepcollide_core.registry import Registry
 from deepcollide_core.sampling import Split
 from deepcollide_core.scene import Scene
+from deepcollide_core.segments import intervals
 from deepcollide_core.simulation import CollisionWorld
 from deepcollide_core.spec import TrainingRequest, resolve_scene
 from deepcollide_core.termmargins import (
@@ -72,6 +75,7 @@ __all__ = [
     "Scored",
     "evaluate",
     "label_request",
+    "planner_points",
     "run_training",
 ]
 
@@ -134,7 +138,8 @@ class CalibrationParts:
     """The calibration stream as certification uses it (`termmargins.calibration_parts`): the
     term margins fitted on `fit` and its own top-up rows, the operating points certified on
     `certify` and its own, the verify band (default answers, which no margin changes) on the
-    whole `split`; `distribution` says what the rows were drawn from."""
+    whole `split`; `distribution` says what the rows were drawn from. The levels' thresholds
+    are also bounded on `planner` (calibration.planner_bounds)."""
 
     split: Dataset
     certify: Dataset
@@ -142,6 +147,8 @@ class CalibrationParts:
     fit: Dataset | None
     fit_top_up: TermTopUp | None
     distribution: str
+    planner: Dataset | None = None
+    """Points along planner edges from the split's free rows (`planner_points`)."""
 
 
 def _scored(module: torch.nn.Module, data: Dataset | None) -> Scored | None:
@@ -168,6 +175,15 @@ def _certification(parts: CalibrationParts | None, terms: int) -> dict[str, Any]
         "bounds": terms + 1,
         "certify": rows(parts.certify, parts.certify_top_up) if parts else None,
         "fit": rows(parts.fit, parts.fit_top_up) if parts else None,
+        "planner_edges": None
+        if parts is None or parts.planner is None
+        else {
+            "distribution": f"one point an edge, uniform over its checked points: edges from "
+            f"the split's free rows toward targets {EDGE_RAD} rad away (largest joint move, "
+            f"clipped to the limits), checked every {EDGE_RESOLUTION} rad",
+            "rows": len(parts.planner),
+            "labelled": len(parts.planner),
+        },
     }
 
 
@@ -232,6 +248,15 @@ def evaluate(
     if differs and scored_test is not None:
         band_test = scored_test[0]
     val_at_safety = predict_proba(at_safety, validation.q) if differs else val_probabilities
+    planner = None
+    if calibration is not None and calibration.planner is not None:
+        points = calibration.planner
+        planner = (
+            predict_proba(at_safety, points.q, device="cpu"),
+            points.y,
+            points.terms,
+            proven_colliding_rows(model, points.q),
+        )
     evaluation.update(
         calibrate(
             scored_certify,
@@ -243,6 +268,8 @@ def evaluate(
             band_test=band_test,
             validation=(val_at_safety, validation.y),
             fit=fitted.positives if fitted else None,
+            planner=planner,
+            share=len(calibration.certify) / len(calibration.split) if calibration else 1.0,
         )
     )
     if model.kind in CLEARANCE_LOGIT_KINDS:  # their thresholds are clearance margins: say which
@@ -407,7 +434,26 @@ def _calibration_parts(
         fit=fit,
         fit_top_up=top_ups[0] if fit is not None else None,
         distribution="the uploaded dataset's own rows" if uploaded else "uniform",
+        planner=None if uploaded else planner_points(request, scene, calibration),
     )
+
+
+def planner_points(request: TrainingRequest, scene: Scene, calibration: Dataset) -> Dataset:
+    """One labelled point along a planner edge from each free row of `calibration` (the split
+    here; calibration.planner_bounds): toward a random target `EDGE_RAD` away (largest joint move,
+    clipped to the limits), at a checked point drawn uniformly, endpoints included, at
+    `EDGE_RESOLUTION`. Seeded by the request; one PyBullet label a free split row. The
+    thresholds are chosen on the split's positives, the margins on the fit half's, so given
+    the labels these points are independent of both."""
+    start = calibration.q[calibration.y == 0].astype(np.float64)
+    rng = np.random.default_rng([request.dataset.seed, len(calibration), 0xED6E])
+    with Labeler(scene, label_options(request)) as labeler:  # contacts: what certifies
+        direction = rng.normal(size=start.shape)
+        direction *= EDGE_RAD / np.abs(direction).max(axis=1, keepdims=True)
+        end = np.clip(start + direction, labeler.lower, labeler.upper)
+        steps = intervals(np.stack([start, end], axis=1), EDGE_RESOLUTION)
+        fraction = rng.integers(0, steps.astype(np.int64) + 1) / steps
+        return labeler.configurations(start + fraction[:, None] * (end - start))
 
 
 def _top_up(

@@ -15,6 +15,7 @@ from deepcollide_core.calibration import (
     labels_to_certify,
     lower_bound,
     operating_point,
+    planner_bounds,
     upper_bound,
 )
 from deepcollide_core.predictor import Predictor
@@ -341,3 +342,23 @@ def test_the_joint_statement_holds_in_95_percent_of_draws() -> None:
         )
     # binomial slack: with p = 0.05, 300 draws exceed 24 failures with probability < 1 %
     assert failures / draws <= 0.05 + 0.03
+
+
+def test_a_threshold_chosen_elsewhere_is_bounded_on_planner_points_as_it_stands() -> None:
+    """On planner-edge points no threshold is chosen: each bound is the Clopper–Pearson bound
+    of the count the stored threshold catches, at the level of the scene's terms."""
+    prob, y, terms = _three_terms(np.random.default_rng(14), 10_000)
+    proven = (y == 1) & (prob > 0.99)
+    bounds = planner_bounds(prob, y, terms, NAMES_3, 0.3, 0.995, proven)
+    level = bound_confidence(3)
+    unproven = (y == 1) & ~proven
+    caught = int((prob[unproven] >= 0.3).sum())
+    assert bounds["positives"] == unproven.sum() and bounds["bound_confidence"] == level
+    assert bounds["tpr_lower_bound"] == lower_bound(caught, int(unproven.sum()), level)
+    assert bounds["reaches_target"] == (bounds["tpr_lower_bound"] >= 0.995)
+    for t, name in enumerate(NAMES_3):
+        own = prob[(terms[:, t] == 1) & ~proven]
+        term = bounds["terms"][name]
+        assert term["tpr_lower_bound"] == lower_bound(int((own >= 0.3).sum()), len(own), level)
+        assert (name in bounds["terms_below_target"]) == (term["tpr_lower_bound"] < 0.99)
+    assert "arm0-arm1" in bounds["terms_below_target"]  # ~100 positives bound nothing at 99 %

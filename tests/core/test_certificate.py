@@ -3,7 +3,7 @@
 A small two-arm links model (every pair to the networks, so most collisions are left to them,
 and term margins to fit) is trained and certified by `run_training`; its safety answers are
 then taken from the predictor, as `/predict` gets them, margins included, on fresh PyBullet
-labels.
+labels, and on fresh points along planner edges.
 """
 
 from __future__ import annotations
@@ -11,10 +11,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from deepcollide_core.calibration import TERM_TPR_TARGET, bound_confidence, operating_point
+from deepcollide_core.calibration import (
+    TERM_TPR_TARGET,
+    bound_confidence,
+    labels_to_certify,
+    operating_point,
+)
 from deepcollide_core.dataset import Dataset
 from deepcollide_core.labeling import Labeler, Rows, label_options
-from deepcollide_core.pipeline import run_training
+from deepcollide_core.pipeline import planner_points, run_training
 from deepcollide_core.predictor import Predictor
 from deepcollide_core.registry import Registry
 from deepcollide_core.sampling import uniform
@@ -96,6 +101,10 @@ def test_margins_and_bounds_come_from_disjoint_rows_scored_as_served(
         assert extra["fit_positives"] == int(fit.y.sum())
         assert extra["tpr_lower_bound"] == pytest.approx(again["tpr_lower_bound"])
         assert stored.bound_confidence == bound_confidence(3) and stored.confidence == 0.95
+    short = next(p for p in evaluation.operating_points if p.target_tpr == 0.999)
+    rate = float(certify.y.mean())  # its refusal counts the split the fit half also takes
+    needed = labels_to_certify(0.999, rate, bound_confidence(3))
+    assert short.threshold is None and short.labels_to_certify == 2 * needed
 
 
 def test_the_stored_levels_hold_on_fresh_configurations(
@@ -139,3 +148,26 @@ def test_the_joint_statement_holds_on_fresh_resamples(predictor: Predictor, fres
         failures += bool(fails)
     assert certified_terms >= draws * 2  # the terms are in the statement, not left out
     assert failures / draws <= 0.05 + 0.05
+
+
+def test_the_planner_edge_bounds_hold_on_fresh_planner_edges(
+    predictor: Predictor, fresh: Dataset
+) -> None:
+    """Each level's bounds on the planner distribution (one point along an edge from each of
+    the split's free rows) hold on fresh points drawn the same way from fresh free
+    configurations, answered by the served pass: overall and per term."""
+    evaluation = predictor.manifest.evaluation
+    record = (evaluation.certification or {})["planner_edges"]
+    assert record["rows"] == int((_split(predictor).y == 0).sum())
+    assert predictor.scene is not None
+    points = planner_points(predictor.manifest.request, predictor.scene, fresh.rows(slice(20_000)))
+    prob = predictor.predict_proba(points.q, safety=True)
+    for target in TARGETS:
+        stored = next(p for p in evaluation.operating_points if p.target_tpr == target)
+        assert stored.threshold is not None
+        edges = (stored.model_extra or {})["planner_edges"]
+        caught = prob >= stored.threshold
+        assert edges["positives"] > 500 and caught[points.y == 1].mean() >= edges["tpr_lower_bound"]
+        for t, name in enumerate(points.term_names):
+            bound = edges["terms"][name]["tpr_lower_bound"]
+            assert caught[points.terms[:, t] == 1].mean() >= bound
