@@ -41,7 +41,7 @@ CORE_LAYERS: list[set[str]] = [
     {"training"},
     {"evaluation", "calibration", "termmargins"},
     {"linkskernel", "linkedges", "fastlinks", "fastpath", "predictor"},
-    {"budget", "pipeline", "sweep"},
+    {"budget", "pipeline", "sweep", "planners"},
     {"cli"},
 ]
 """Core modules (packages by their top name), lowest layer first."""

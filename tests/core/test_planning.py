@@ -1,149 +1,91 @@
-"""RRT-Connect on 2-D toy spaces with an exact, analytic checker (axis-aligned boxes)."""
+"""Planning with OMPL (`planners.plan`) on the one-arm scene, PyBullet as the exact checker, and
+the dense re-check every benchmark path goes through."""
 
 from __future__ import annotations
 
-from typing import Any
+import os
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
 
-from deepcollide_core.planning import PlanResult, dense_points, path_is_free, rrt_connect
+if os.environ.get("CI") != "true":  # CI installs the extra: there a missing ompl fails
+    pytest.importorskip("ompl")
+
+from deepcollide_core.planners import (
+    PLANNERS,
+    PyBulletEdges,
+    dense_points,
+    plan,
+    recheck,
+    space_information,
+)
 from deepcollide_core.segments import interpolate
-
-LOWER, UPPER = np.array([-3.0, -3.0]), np.array([3.0, 3.0])
-START, GOAL = np.array([-2.0, 0.0]), np.array([2.0, 0.0])
-WALL = [(np.array([-0.5, -2.0]), np.array([0.5, 2.0]))]
-"""A wall between START and GOAL with gaps of 1 rad above and below it."""
-CAGE = [
-    (np.array([1.0, -1.0]), np.array([3.0, -0.6])),
-    (np.array([1.0, 0.6]), np.array([3.0, 1.0])),
-    (np.array([1.0, -1.0]), np.array([1.4, 1.0])),
-    (np.array([2.6, -1.0]), np.array([3.0, 1.0])),
-]
-"""A closed box ring around GOAL."""
+from deepcollide_core.simulation import CollisionWorld
+from tests.helpers import one_arm_scene
 
 
-class BoxChecker:
-    """Exact within 0.005 rad: a segment is free iff none of its dense points is in a box.
-    Records every segment it was asked about."""
-
-    def __init__(self, boxes: list[tuple[np.ndarray, np.ndarray]], stop_early: bool = False):
-        self.boxes = boxes
-        self.stop_early = stop_early
-        self.calls: list[np.ndarray] = []
-
-    def point_free(self, points: np.ndarray) -> np.ndarray:
-        inside = [((points >= lo) & (points <= hi)).all(axis=1) for lo, hi in self.boxes]
-        return ~np.any(inside, axis=0) if inside else np.ones(len(points), dtype=bool)
-
-    def __call__(self, segments: np.ndarray) -> np.ndarray:
-        self.calls.append(segments.copy())
-        free = np.zeros(len(segments), dtype=bool)
-        for index, segment in enumerate(segments):
-            free[index] = self.point_free(dense_points(segment, 0.005)).all()
-            if self.stop_early and not free[index]:
-                break  # the rest stay False, unchecked: what PyBullet's early exit does
-        return free
+@pytest.fixture(scope="module")
+def world() -> Iterator[CollisionWorld]:
+    with CollisionWorld(one_arm_scene()) as opened:
+        yield opened
 
 
-def plan(checker: BoxChecker, seed: int = 0, **options: Any) -> PlanResult:
-    return rrt_connect(
-        START, GOAL, LOWER, UPPER, checker, rng=np.random.default_rng(seed), **options
+def free_query(world: CollisionWorld, seed: int, apart: float = 4.0) -> tuple[np.ndarray, ...]:
+    """A start and a goal PyBullet calls free, at least `apart` rad apart, whose straight
+    edge collides: a query a planner has to search for."""
+    rng = np.random.default_rng(seed)
+    checker = PyBulletEdges(world)
+    while True:
+        start, goal = rng.uniform(world.lower, world.upper, (2, world.dof))
+        if (
+            np.linalg.norm(goal - start) >= apart
+            and checker.is_free(start)
+            and checker.is_free(goal)
+            and checker.first_collision(start, goal) is not None
+        ):
+            return start, goal
+
+
+@pytest.mark.parametrize("planner", sorted(PLANNERS))
+def test_a_planned_path_is_checked_free_and_joins_start_to_goal(
+    world: CollisionWorld, planner: str
+) -> None:
+    start, goal = free_query(world, seed=1)
+    checker = PyBulletEdges(world)
+    si = space_information(checker)
+    result = plan(si, start, goal, planner=planner, budget=3.0)
+    assert result.status == "Exact solution" and result.path is not None
+    np.testing.assert_allclose(result.path[0], start)
+    np.testing.assert_allclose(result.path[-1], goal)
+    edges = np.stack([result.path[:-1], result.path[1:]], axis=1)
+    assert all(checker.first_collision(a, b) is None for a, b in edges)
+    assert ((result.path >= world.lower) & (result.path <= world.upper)).all()
+    assert result.length is not None and result.length >= np.linalg.norm(goal - start)
+    assert si.getMotionValidator().motions > 0 and result.seconds > 0
+    assert not recheck(result.path, world, 0.05).collision.any()  # the points it checked
+
+
+@pytest.mark.parametrize("end", ["start", "goal"])
+def test_a_colliding_start_or_goal_is_refused_at_once(world: CollisionWorld, end: str) -> None:
+    """At once for a goal too, where OMPL would sleep until a deadline a CPU budget never
+    reaches (it waits for a valid goal sample)."""
+    ends = dict(zip(["start", "goal"], free_query(world, seed=2), strict=True))
+    checker = PyBulletEdges(world)
+    candidates = np.random.default_rng(2).uniform(world.lower, world.upper, (500, world.dof))
+    ends[end] = next(q for q in candidates if not checker.is_free(q))
+    result = plan(space_information(checker), ends["start"], ends["goal"], budget=2.0)
+    assert result.path is None and result.status == f"Invalid {end}"
+    assert result.seconds < 0.5
+
+
+def test_the_budget_is_cpu_seconds_and_a_timeout_has_no_path(world: CollisionWorld) -> None:
+    start, goal = free_query(world, seed=3)
+    result = plan(
+        space_information(PyBulletEdges(world)), start, goal, planner="AORRTC", budget=0.4
     )
-
-
-def assert_valid(result: PlanResult, checker: BoxChecker, step: float = 1.5) -> np.ndarray:
-    assert result.path is not None
-    path = result.path
-    np.testing.assert_array_equal(path[0], START)
-    np.testing.assert_array_equal(path[-1], GOAL)
-    assert path_is_free(path, checker)
-    assert checker.point_free(dense_points(path, 0.001)).all()
-    assert (np.linalg.norm(np.diff(path, axis=0), axis=1) <= step + 1e-9).all()
-    return path
-
-
-def test_empty_space_gives_the_straight_line() -> None:
-    checker = BoxChecker([])
-    result = plan(checker)
-    path = assert_valid(result, checker)
-    direction = (GOAL - START) / np.linalg.norm(GOAL - START)
-    offsets = path - START
-    cross = offsets[:, 0] * direction[1] - offsets[:, 1] * direction[0]
-    np.testing.assert_allclose(cross, 0.0, atol=1e-12)
-    assert (np.diff(offsets @ direction) > 0).all()
-    assert result.iterations == 1
-    assert result.checker_calls == 3  # start/goal, the first EXTEND, the CONNECT chain
-
-
-def test_plans_around_a_wall_and_every_edge_passes_the_checker() -> None:
-    checker = BoxChecker(WALL)
-    result = plan(checker)
-    assert result.edges_checked == sum(len(call) for call in checker.calls)
-    assert result.checker_calls == len(checker.calls)
-    assert max(len(call) for call in checker.calls) > 1  # CONNECT sends its chain in one call
-    path = assert_valid(result, checker)
-    assert (np.abs(path[:, 1]) > 1.9).any()  # it went round the wall's end
-
-
-def test_a_checker_that_stops_at_its_first_collision_is_enough() -> None:
-    checker = BoxChecker(WALL, stop_early=True)
-    assert_valid(plan(checker), checker)
-
-
-def test_small_steps_still_give_a_valid_path() -> None:
-    checker = BoxChecker(WALL)
-    assert_valid(plan(checker, step=0.3), checker, step=0.3)
-
-
-def test_respects_the_joint_limits() -> None:
-    lower, upper = np.array([-2.5, -2.2]), np.array([2.5, 0.4])
-    checker = BoxChecker([(np.array([-0.5, -2.0]), np.array([0.5, 0.0]))])
-    for seed in range(5):
-        result = rrt_connect(
-            START, GOAL, lower, upper, checker, rng=np.random.default_rng(seed), step=0.5
-        )
-        assert result.path is not None
-        asked = np.concatenate(checker.calls).reshape(-1, 2)
-        assert ((asked >= lower) & (asked <= upper)).all()
-    with pytest.raises(ValueError, match="outside the joint limits"):
-        rrt_connect(
-            np.array([-2.0, 1.0]), GOAL, lower, upper, checker, rng=np.random.default_rng(0)
-        )
-
-
-def test_deterministic_for_a_seed() -> None:
-    first, again = plan(BoxChecker(WALL), seed=7), plan(BoxChecker(WALL), seed=7)
-    other = plan(BoxChecker(WALL), seed=8)
-    assert first.path is not None and again.path is not None and other.path is not None
-    np.testing.assert_array_equal(first.path, again.path)
-    assert (first.iterations, first.edges_checked) == (again.iterations, again.edges_checked)
-    assert first.path.shape != other.path.shape or not np.array_equal(first.path, other.path)
-
-
-def test_walled_off_goal_gives_none_within_the_time_budget() -> None:
-    result = plan(BoxChecker(CAGE), max_seconds=0.3)
-    assert result.path is None
-    assert result.iterations > 10
-    assert 0.3 <= result.seconds < 0.3 + 0.2
-
-
-def test_walled_off_goal_gives_none_after_the_iteration_budget() -> None:
-    result = plan(BoxChecker(CAGE), max_iterations=50)
-    assert result.path is None
-    assert result.iterations == 50
-
-
-def test_start_called_colliding_stops_at_once() -> None:
-    checker = BoxChecker([(np.array([-2.5, -0.5]), np.array([-1.5, 0.5]))])
-    result = plan(checker)
-    assert result.path is None
-    assert (result.iterations, result.checker_calls, result.edges_checked) == (0, 1, 2)
-
-
-def test_a_checker_answering_the_wrong_shape_is_an_error() -> None:
-    with pytest.raises(ValueError, match="must answer"):
-        plan(lambda segments: np.ones(len(segments) + 1, dtype=bool))  # type: ignore[arg-type]
+    assert result.path is not None  # AORRTC shortens its path until the budget runs out
+    assert 0.4 <= result.seconds < 1.5
 
 
 def test_dense_points_include_every_vertex_and_respect_the_resolution() -> None:
@@ -156,8 +98,8 @@ def test_dense_points_include_every_vertex_and_respect_the_resolution() -> None:
     np.testing.assert_array_equal(points[-1], path[-1])
     assert len(dense_points(path[:2], 0.05)) == 1 + 5  # max joint change 0.23 → 5 steps
     np.testing.assert_array_equal(dense_points(path[:1], 0.05), path[:1])
-    with pytest.raises(ValueError, match="resolution"):
-        dense_points(path, 0.0)
+    with pytest.raises(ValueError, match="path"):
+        dense_points(path[0], 0.05)
 
 
 def test_dense_points_of_an_edge_are_the_segment_checks_points() -> None:
