@@ -77,6 +77,7 @@ def test_invalid_values_are_refused(field: str, value: object) -> None:
         ServiceSettings.model_validate({field: value})
 
 
+@pytest.mark.slow
 def test_python_m_service_refuses_to_start_with_a_placeholder_key(tmp_path: Path) -> None:
     env = {k: v for k, v in os.environ.items() if not k.startswith("DEEPCOLLIDE_")}
     env |= {"DEEPCOLLIDE_API_KEY": "changeme", "DEEPCOLLIDE_REGISTRY": str(tmp_path)}

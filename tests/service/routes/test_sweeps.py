@@ -63,6 +63,7 @@ def _check_finished(body: dict[str, Any], sweep: SweepRequest, root: Path) -> No
     assert (root / "sweeps" / body["sweep_id"] / "results.csv").is_file()
 
 
+@pytest.mark.slow
 def test_in_process_sweep_through_the_api_and_rerun_reuses_cells(tmp_path: Path) -> None:
     sweep = tiny_sweep()
     with serve(settings_for(tmp_path)) as client:
