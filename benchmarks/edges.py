@@ -32,6 +32,7 @@ import statistics
 import subprocess
 import time
 from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -109,7 +110,7 @@ def edge_rows(
 ) -> list[dict[str, Any]]:
     """One edge per call (median over the edges) and 64 per call (per edge), against
     PyBullet's early exit on the same edges."""
-    exact = [best_seconds(lambda e=e: pybullet_edge(world, e), 1) for e in edges]
+    exact = [best_seconds(partial(pybullet_edge, world, e), 1) for e in edges]
     batches = [edges[i : i + 64] for i in range(0, len(edges) - 63, 64)]
     exact_batches = [sum(exact[i : i + 64]) / 64 for i in range(0, len(edges) - 63, 64)]
     rows = []
@@ -123,10 +124,10 @@ def edge_rows(
             return predictor.check_segments(segments, RESOLUTION, **options)
 
         check(edges[:2])  # compiled and warm
-        one = [best_seconds(lambda e=e: check(e[None]), 3) for e in edges]
+        one = [best_seconds(partial(check, e[None]), 3) for e in edges]
         rows.append(row(f"one edge, {label}", statistics.median(one), statistics.median(exact)))
         if batches:
-            many = statistics.median([best_seconds(lambda b=b: check(b), 3) / 64 for b in batches])
+            many = statistics.median([best_seconds(partial(check, b), 3) / 64 for b in batches])
             rows.append(
                 row(f"64 edges per call, per edge, {label}", many, statistics.median(exact_batches))
             )
@@ -138,12 +139,12 @@ def batch_rows(predictor: Predictor, world: CollisionWorld) -> list[dict[str, An
     configuration at a time on the same rows."""
     q = np.random.default_rng(1).uniform(predictor.lower, predictor.upper, (5_000, predictor.dof))
     q = q.astype(np.float32)
-    exact = statistics.median([best_seconds(lambda r=r: world.label(r[None]), 1) for r in q[:300]])
+    exact = statistics.median([best_seconds(partial(world.label, r[None]), 1) for r in q[:300]])
     rows = []
     for batch in (1, 20, 5_000):
         chunks = [q[i : i + batch] for i in range(0, min(len(q), 300 * batch), batch)]
         seconds = statistics.median(
-            [best_seconds(lambda c=c: predictor.predict_proba(c), 3) for c in chunks]
+            [best_seconds(partial(predictor.predict_proba, c), 3) for c in chunks]
         )
         rows.append(row(f"predict_proba, batch {batch}, per configuration", seconds / batch, exact))
     return rows

@@ -1,9 +1,9 @@
 """The serving modules of `deepcollide-links`: the compiled CPU pass, and a torch path.
 
-On the CPU without gradients a call runs the compiled pass (linkskernel.py) and then the
-three networks' products on the ambiguous pairs alone. The torch path (`FastLinks.clearance`)
-serves GPUs, gradients and machines without numba; it is written for few, fat tensor
-operations:
+On the CPU without gradients a call runs the compiled pass (linkskernel.py: kinematics,
+mid-phase and the three networks, float32), and edges are walked in it (linkedges.py). The
+torch path (`FastLinks.clearance`) serves GPUs, gradients and machines without numba; it is
+written for few, fat tensor operations:
 - link frames from `SceneKinematics.link_frames` (identical arms walked together), the bases
   joined by one concatenation and one gather;
 - one broadphase per obstacle kind against that kind's own bounds (no mask splitting later);
@@ -11,9 +11,9 @@ operations:
   asked about a configuration the mid-phase proved colliding;
 - every per-pair constant gathered per global link up front (keypoints, one-hot rows of the
   first layer), so a pair's first layer is one product plus one gathered bias;
-- the Fourier phases in float32, every product in `dtype` (bfloat16 on AMX CPUs and GPUs
-  when the pipeline measured it as accurate: a third of the work is the first layer, so it
-  must not stay in float32), only the clearance output row.
+- the Fourier phases in float32, every product in `dtype` (bfloat16 on GPUs when the
+  pipeline measured it as accurate: a third of the work is the first layer, so it must not
+  stay in float32), only the clearance output row.
 Numerically both are `LinksHead` up to the dtype's rounding (tests/core/models/test_links.py).
 """
 
@@ -114,7 +114,7 @@ class _FastNet(nn.Module):
         self._lists = {}
         return super()._apply(fn, recurse)
 
-    def kernel_net(self, trained: bool) -> linkedges.KernelNet:
+    def kernel_net(self, trained: bool) -> linkskernel.KernelNet:
         """These float32 weights as the compiled edge walk reads them."""
         weights, biases = self._plain(small=True)
 
@@ -123,7 +123,7 @@ class _FastNet(nn.Module):
 
         width = weights[0].shape[1]
         hidden = [f32(w) for w in weights[1:-1]]
-        return linkedges.KernelNet(
+        return linkskernel.KernelNet(
             first=f32(weights[0]),
             type_rows=f32(self.type_rows),
             type_rows_b=f32(self.type_rows_b),
@@ -219,7 +219,9 @@ class FastLinks(nn.Module):
         self.ball = _FastNet(nets["sphere"], 3, count, False, dtype)  # type: ignore[arg-type]
         self.link = _FastNet(nets["link"], 2 * points, count, True, dtype)  # type: ignore[arg-type]
         self.tables = kernel_tables(self) if linkskernel.available() else None
-        self.nets = kernel_nets(self) if self.tables is not None else None
+        self.compiled = (
+            None if self.tables is None else linkskernel.compiled(self.tables, kernel_nets(self))
+        )
 
     def frames(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Every link's rotation (n, G, 3, 3) and origin (n, G, 3), bases included."""
@@ -351,34 +353,25 @@ class FastLinks(nn.Module):
         return -self.clearance(q) / LOGIT_METRES
 
     def compiled_clearance(self, q: torch.Tensor) -> torch.Tensor:
-        """`clearance` by the compiled pass (linkskernel.py), on as many threads as torch
-        uses: the mid-phase and the networks' inputs in one call, then each network's
-        products on its ambiguous rows."""
-        assert self.tables is not None
-        result, ambiguous = linkskernel.certain_and_ambiguous(
-            self.tables,
+        """`clearance` by the compiled CPU pass (linkskernel.py), in float32 whatever the
+        module's dtype, on as many threads as torch uses."""
+        assert self.compiled is not None
+        values = linkskernel.clearances(
+            self.compiled,
             q.detach().cpu().numpy(),
             MAX_DISTANCE,
             PROVEN_OFFSET,
             torch.get_num_threads(),
         )
-        for name, net in (("box", self.box), ("sphere", self.ball), ("link", self.link)):
-            found = ambiguous[name]
-            if not len(found.rows):
-                continue
-            if name == "link":
-                bias = net.type_rows.index_select(0, found.types[:, 0])
-                bias = bias + net.type_rows_b.index_select(0, found.types[:, 1])
-            else:
-                bias = net.type_rows.index_select(0, found.types)
-            if self.trained[name]:
-                values = net.layers(found.x, bias)
-            else:
-                values = torch.zeros(len(found.rows))
-            if self.margined:
-                values = values - found.margin
-            result = result.scatter_reduce(0, found.rows, values, "amin")
-        return result.to(q.device)
+        return torch.from_numpy(values.astype(np.float32)).to(q.device)
+
+    def probability(self, q: np.ndarray) -> np.ndarray:
+        """P(collision) (n,) float32 of rows q (n, dof) by the compiled CPU pass, numpy in and
+        out: what a CPU predictor answers with (no tensor is made)."""
+        assert self.compiled is not None
+        return linkskernel.probabilities(
+            self.compiled, q, LOGIT_METRES, MAX_DISTANCE, PROVEN_OFFSET, torch.get_num_threads()
+        )
 
     def walk_edges(
         self,
@@ -390,11 +383,10 @@ class FastLinks(nn.Module):
     ) -> linkedges.EdgeWalk | None:
         """Edges (m, 2, dof) walked in the compiled pass (linkedges.py), a point colliding at
         clearance ≤ `cut` metres; None where that pass is not there (no numba)."""
-        if self.tables is None or self.nets is None:
+        if self.compiled is None:
             return None
         return linkedges.walk_edges(
-            self.tables,
-            self.nets,
+            self.compiled,
             segments,
             steps,
             cut,
@@ -405,9 +397,9 @@ class FastLinks(nn.Module):
         )
 
 
-def kernel_nets(fast: FastLinks) -> linkedges.KernelNets:
+def kernel_nets(fast: FastLinks) -> linkskernel.KernelNets:
     """The three pair networks' float32 weights for the compiled edge walk."""
-    return linkedges.KernelNets(
+    return linkskernel.KernelNets(
         box=fast.box.kernel_net(fast.trained["box"]),
         sphere=fast.ball.kernel_net(fast.trained["sphere"]),
         link=fast.link.kernel_net(fast.trained["link"]),

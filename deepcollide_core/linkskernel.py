@@ -1,13 +1,15 @@
-"""The CPU path of `deepcollide-links`: one compiled pass instead of hundreds of tensor ops.
+"""The CPU pass of `deepcollide-links`: one compiled routine, from joint angles to clearance.
 
-A call to the torch serving path (fastlinks.py) costs its ~400 tensor operations, about a
-millisecond at a planner's batch sizes, and at large batches its mid-phase — every candidate
-pair against both sphere coverings, as batched tensors — costs more than the networks. Here
-the same model runs as one numba-compiled pass — forward kinematics (4×4 transforms), the
-broadphase over the statically possible pairs, the sphere mid-phase, and the networks' input
-features for the pairs it leaves ambiguous in configurations it did not prove colliding —
-followed by the three networks' products on just those rows. A large batch is split across
-threads. The answer is `FastLinks`' to float32 rounding (tests/core/models/test_links.py).
+A call to the torch path (fastlinks.py) costs its ~400 tensor operations, about a millisecond
+at a planner's batch sizes. Here the same model runs as one numba-compiled pass per chunk of
+configurations: forward kinematics (4×4 transforms), the broadphase over the statically
+possible pairs (one flat loop), the sphere mid-phase, and, for the pairs it leaves ambiguous
+in configurations it did not prove colliding, the networks' input rows and the networks
+themselves — float32 products of the serving weights, a chunk's rows at a time so that each
+weight is read once per chunk. This one pass serves every CPU batch, certifies the safety
+levels (the pipeline scores through the module that serves) and walks planners' edges
+(linkedges.py); a large batch is split across threads. It is `FastLinks.clearance` (torch)
+within 1e-5 m (tests/core/models/test_links.py).
 
 numba compiles on first use (cached on disk, `cache=True`); `available()` is False where it
 cannot be imported, and `FastLinks` then keeps its torch path for every batch.
@@ -18,23 +20,26 @@ from __future__ import annotations
 import math
 import os
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 import numpy as np
-import torch
 
 try:  # an accelerator: everything works without it, only slower at small batches
-    from numba import njit
+    from numba import njit, typed
 except ImportError:  # pragma: no cover - numba is a declared dependency
-    njit = None  # type: ignore[assignment]
+    njit = typed = None  # type: ignore[assignment]
 
 __all__ = [
+    "CHUNK_ROWS",
     "PARALLEL_MIN_ROWS",
-    "Ambiguous",
+    "KernelNet",
+    "KernelNets",
     "KernelTables",
     "available",
-    "certain_and_ambiguous",
+    "clearances",
+    "compiled",
+    "input_width",
+    "probabilities",
 ]
 
 
@@ -81,6 +86,26 @@ class KernelTables(NamedTuple):
     keypoints: np.ndarray  # (T, P, 3)
     frequencies: np.ndarray  # (F,)
     sphere_frequencies: np.ndarray  # (F',)
+
+
+class KernelNet(NamedTuple):
+    """One pair network's serving weights for compiled code (float32, `fastlinks._FastNet`):
+    x (in,) → relu(x·first + type_rows[a] (+ type_rows_b[b])) → hidden layers → clearance (m)."""
+
+    first: np.ndarray  # (in, h): the geometry and size columns of the first layer
+    type_rows: np.ndarray  # (T, h): first-layer bias per link type (a's type for link pairs)
+    type_rows_b: np.ndarray  # (T, h): the second link type's rows (link pairs; (0, h) else)
+    hidden: np.ndarray  # (D, h, h)
+    hidden_bias: np.ndarray  # (D, h)
+    out: np.ndarray  # (h,): the clearance output column, metres
+    out_bias: float
+    trained: bool  # an untrained network answers 0 m
+
+
+class KernelNets(NamedTuple):
+    box: KernelNet
+    sphere: KernelNet
+    link: KernelNet
 
 
 def _jit(function: Any) -> Any:
@@ -153,40 +178,6 @@ def _frames_one(
                     + frame[a, 3] * joint[3, b]
                 )
         out[moving_global[j]] = moving[j]
-
-
-@_jit
-def _frames(
-    q: np.ndarray,
-    parent: np.ndarray,
-    column: np.ndarray,
-    kind: np.ndarray,
-    parts: np.ndarray,
-    base: np.ndarray,
-    moving_global: np.ndarray,
-    base_global: np.ndarray,
-    links: int,
-) -> np.ndarray:
-    """(n, G, 4, 4) world transforms of every link of each configuration (`_frames_one`)."""
-    n = q.shape[0]
-    out = np.zeros((n, links, 4, 4))
-    moving = np.zeros((parent.shape[0], 4, 4))
-    joint = np.empty((4, 4))
-    for i in range(n):
-        _frames_one(
-            q[i],
-            parent,
-            column,
-            kind,
-            parts,
-            base,
-            moving_global,
-            base_global,
-            out[i],
-            moving,
-            joint,
-        )
-    return out
 
 
 @_jit
@@ -270,78 +261,6 @@ def _bounds(
         else:
             ub = best
     return lb, ub
-
-
-@_jit
-def _sweep(
-    frames: np.ndarray,
-    centres: np.ndarray,
-    types: np.ndarray,
-    pairs: np.ndarray,
-    reach2: np.ndarray,
-    margin: np.ndarray,
-    kind: int,
-    has_bounds: bool,
-    tables: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
-    obstacles: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
-    certain: np.ndarray,
-    proven: np.ndarray,
-    proven_offset: float,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Candidates of one pair kind (0 box, 1 sphere, 2 link) among the static pairs, with
-    `centres` (n, G, 3) the links' world bounding-sphere centres: settle what the mid-phase
-    can in `certain` (in place, min, less the pair's `margin`; a penetrating pair's ub less
-    `proven_offset` too), mark in `proven` the configurations with a penetrating pair;
-    return the (row, pair) of the ambiguous ones and their ub (+inf without coverings)."""
-    n = frames.shape[0]
-    positions = obstacles[0]
-    found = np.empty((n * pairs.shape[0], 2), dtype=np.int64)
-    upper = np.empty(n * pairs.shape[0])
-    scratch = np.empty((2, max(tables[0].shape[1], tables[2].shape[1]), 3))
-    count = 0
-    for i in range(n):
-        for p in range(pairs.shape[0]):
-            g, other = pairs[p, 0], pairs[p, 1]
-            target = centres[i, other] if kind == 2 else positions[other]
-            c = centres[i, g]
-            gap2 = (c[0] - target[0]) ** 2 + (c[1] - target[1]) ** 2 + (c[2] - target[2]) ** 2
-            if gap2 >= reach2[p]:
-                continue
-            ub = np.inf
-            if has_bounds:
-                tb = types[other] if kind == 2 else 0
-                frame_b = frames[i, other] if kind == 2 else frames[i, g]
-                lb, ub = _bounds(
-                    frames[i, g], types[g], frame_b, tb, other, kind, tables, obstacles, scratch
-                )
-                if lb > 0.0:
-                    certain[i] = min(certain[i], lb - margin[p])
-                    continue
-                if ub < 0.0:
-                    certain[i] = min(certain[i], ub - proven_offset - margin[p])
-                    proven[i] = True
-                    continue
-            found[count, 0] = i
-            found[count, 1] = p
-            upper[count] = ub
-            count += 1
-    return found[:count], upper[:count]
-
-
-@_jit
-def _centres(frames: np.ndarray, local: np.ndarray) -> np.ndarray:
-    """World bounding-sphere centres (n, G, 3) of every link."""
-    out = np.empty((frames.shape[0], frames.shape[1], 3))
-    for i in range(frames.shape[0]):
-        for g in range(frames.shape[1]):
-            for a in range(3):
-                out[i, g, a] = (
-                    frames[i, g, a, 0] * local[g, 0]
-                    + frames[i, g, a, 1] * local[g, 1]
-                    + frames[i, g, a, 2] * local[g, 2]
-                    + frames[i, g, a, 3]
-                )
-    return out
 
 
 @_jit
@@ -438,84 +357,353 @@ def input_width(points: int, frequencies: int, kind: int) -> int:
 _input_width = _jit(input_width)
 
 
-@_jit
-def _obstacle_features(
-    frames: np.ndarray,
-    found: np.ndarray,
-    pairs: np.ndarray,
-    types: np.ndarray,
-    keypoints: np.ndarray,
-    frequencies: np.ndarray,
-    pos: np.ndarray,
-    rot: np.ndarray,
-    half: np.ndarray,
-    radius: np.ndarray,
-    cube: np.ndarray,
-    box: bool,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Rows of a box (or sphere) network's input for the ambiguous pairs; their link types."""
-    m = found.shape[0]
-    width = _input_width(keypoints.shape[1], frequencies.shape[0], 0 if box else 1)
-    x = np.empty((m, width), dtype=np.float32)
-    kinds = np.empty(m, dtype=np.int64)
-    row = np.empty(width)
-    for r in range(m):
-        i, p = found[r, 0], found[r, 1]
-        g, o = pairs[p, 0], pairs[p, 1]
-        kinds[r] = types[g]
-        if box:
-            _box_input(
-                frames[i, g],
-                keypoints[types[g]],
-                rot[o],
-                pos[o],
-                half[o],
-                cube[o],
-                frequencies,
-                row,
-            )
-        else:
-            _sphere_input(frames[i, g], pos[o], radius[o], frequencies, row)
-        x[r] = row
-    return x, kinds
+CHUNK_ROWS = 64
+"""Configurations one compiled step takes: their ambiguous pairs share each network's pass."""
+NET_ROWS = 64
+"""Pair rows a network pass holds before it runs (a chunk with more runs it several times)."""
 
 
 @_jit
-def _link_features(
-    frames: np.ndarray,
-    found: np.ndarray,
-    pairs: np.ndarray,
-    types: np.ndarray,
-    keypoints: np.ndarray,
-    frequencies: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Rows of the link–link network's input (lower link type first); both types."""
-    m = found.shape[0]
-    width = _input_width(keypoints.shape[1], frequencies.shape[0], 2)
-    x = np.empty((m, width), dtype=np.float32)
-    kinds = np.empty((m, 2), dtype=np.int64)
-    row = np.empty(width)
+def _net_rows(
+    net: KernelNet,
+    x: np.ndarray,
+    type_a: np.ndarray,
+    type_b: np.ndarray,
+    m: int,
+    h1: np.ndarray,
+    h2: np.ndarray,
+    out: np.ndarray,
+) -> None:
+    """A network's clearances (metres) of input rows x[:m] (link types a, b ≥ 0 for link
+    pairs) into out[:m]; each weight row is read once for all m rows."""
+    if not net.trained:
+        out[:m] = 0.0
+        return
+    width = net.first.shape[1]
     for r in range(m):
-        i, p = found[r, 0], found[r, 1]
-        a, b = pairs[p, 0], pairs[p, 1]
-        if types[a] > types[b]:
-            a, b = b, a
-        kinds[r, 0], kinds[r, 1] = types[a], types[b]
-        _link_input(
-            frames[i, a], frames[i, b], keypoints[types[a]], keypoints[types[b]], frequencies, row
+        h1[r, :width] = net.type_rows[type_a[r]]
+        if type_b[r] >= 0:
+            for j in range(width):
+                h1[r, j] += net.type_rows_b[type_b[r], j]
+    for i in range(net.first.shape[0]):
+        weights = net.first[i]
+        for r in range(m):
+            xi = x[r, i]
+            for j in range(width):
+                h1[r, j] += xi * weights[j]
+    a, b = h1, h2
+    for d in range(net.hidden.shape[0]):
+        for r in range(m):
+            for j in range(width):
+                a[r, j] = max(a[r, j], 0.0)
+            b[r, :width] = net.hidden_bias[d]
+        for i in range(width):
+            weights = net.hidden[d, i]
+            for r in range(m):
+                ai = a[r, i]
+                if ai != 0.0:
+                    for j in range(width):
+                        b[r, j] += ai * weights[j]
+        a, b = b, a
+    for r in range(m):
+        total = np.float32(net.out_bias)
+        for j in range(width):
+            total += max(a[r, j], 0.0) * net.out[j]
+        out[r] = total
+
+
+class _Workspace(NamedTuple):
+    """Scratch of the pass, allocated once per call."""
+
+    frames: np.ndarray  # (G, 4, 4)
+    moving: np.ndarray  # (L, 4, 4)
+    joint: np.ndarray  # (4, 4)
+    centres: np.ndarray  # (G + O, 3): the links' bounding-sphere centres, then the obstacles'
+    spheres: np.ndarray  # (2, K, 3): placed covering spheres
+    pair_kind: np.ndarray  # (P,) one configuration's ambiguous pairs
+    pair_index: np.ndarray  # (P,)
+    pair_ub: np.ndarray  # (P,)
+    row: np.ndarray  # (W,) float64: one input row as built
+    x: np.ndarray  # (3, NET_ROWS, W) float32: the pending rows of each network
+    type_a: np.ndarray  # (3, NET_ROWS)
+    type_b: np.ndarray  # (3, NET_ROWS)
+    owner: np.ndarray  # (3, NET_ROWS): the configuration (in the chunk) of each pending row
+    margin: np.ndarray  # (3, NET_ROWS): its term margin
+    pending: np.ndarray  # (3,) rows pending per network
+    h1: np.ndarray  # (NET_ROWS, H) float32
+    h2: np.ndarray
+    values: np.ndarray  # (NET_ROWS,) float32
+
+
+@_jit
+def _workspace(t: KernelTables, nets: KernelNets) -> _Workspace:
+    links = t.link_type.shape[0]
+    pairs = t.flat_pairs.shape[0]
+    widest = max(
+        _input_width(t.keypoints.shape[1], t.frequencies.shape[0], 0),
+        _input_width(t.keypoints.shape[1], t.sphere_frequencies.shape[0], 1),
+        _input_width(t.keypoints.shape[1], t.frequencies.shape[0], 2),
+    )
+    hidden = max(nets.box.first.shape[1], nets.sphere.first.shape[1], nets.link.first.shape[1])
+    return _Workspace(
+        np.zeros((links, 4, 4)),
+        np.zeros((t.parent.shape[0], 4, 4)),
+        np.empty((4, 4)),
+        np.concatenate((np.zeros((links, 3)), t.obstacle_position)),
+        np.empty((2, max(t.outer_centres.shape[1], t.inner_centres.shape[1]), 3)),
+        np.empty(pairs, dtype=np.int64),
+        np.empty(pairs, dtype=np.int64),
+        np.empty(pairs),
+        np.empty(widest),
+        np.empty((3, NET_ROWS, widest), dtype=np.float32),
+        np.empty((3, NET_ROWS), dtype=np.int64),
+        np.empty((3, NET_ROWS), dtype=np.int64),
+        np.empty((3, NET_ROWS), dtype=np.int64),
+        np.empty((3, NET_ROWS)),
+        np.zeros(3, dtype=np.int64),
+        np.empty((NET_ROWS, hidden), dtype=np.float32),
+        np.empty((NET_ROWS, hidden), dtype=np.float32),
+        np.empty(NET_ROWS, dtype=np.float32),
+    )
+
+
+@_jit
+def _flush(nets: KernelNets, kind: int, w: _Workspace, lowest: np.ndarray) -> None:
+    """Run network `kind` on its pending rows and fold their clearances (less their margins)
+    into `lowest` of the configurations they belong to."""
+    m = w.pending[kind]
+    if m == 0:
+        return
+    net = nets.box if kind == 0 else nets.sphere if kind == 1 else nets.link
+    width = net.first.shape[0]
+    _net_rows(net, w.x[kind, :, :width], w.type_a[kind], w.type_b[kind], m, w.h1, w.h2, w.values)
+    for r in range(m):
+        i = w.owner[kind, r]
+        lowest[i] = min(lowest[i], w.values[r] - w.margin[kind, r])
+    w.pending[kind] = 0
+
+
+@_jit
+def _queue(
+    t: KernelTables,
+    nets: KernelNets,
+    w: _Workspace,
+    kind: int,
+    p: int,
+    owner: int,
+    lowest: np.ndarray,
+) -> None:
+    """Build pair `p`'s (of `kind`) network input row from the current frames and queue it
+    for its network, running the network first if its queue is full."""
+    if w.pending[kind] == NET_ROWS:
+        _flush(nets, kind, w, lowest)
+    frames, types, row = w.frames, t.link_type, w.row
+    type_b = -1
+    if kind == 0:
+        g, o = t.box_pairs[p, 0], t.box_pairs[p, 1]
+        type_a, margin = types[g], t.box_margin[p]
+        width = _input_width(t.keypoints.shape[1], t.frequencies.shape[0], 0)
+        _box_input(
+            frames[g],
+            t.keypoints[type_a],
+            t.obstacle_rotation[o],
+            t.obstacle_position[o],
+            t.obstacle_half[o],
+            t.obstacle_cube[o],
+            t.frequencies,
+            row,
         )
-        x[r] = row
-    return x, kinds
+    elif kind == 1:
+        g, o = t.ball_pairs[p, 0], t.ball_pairs[p, 1]
+        type_a, margin = types[g], t.ball_margin[p]
+        width = _input_width(t.keypoints.shape[1], t.sphere_frequencies.shape[0], 1)
+        _sphere_input(
+            frames[g], t.obstacle_position[o], t.obstacle_radius[o], t.sphere_frequencies, row
+        )
+    else:
+        a, b = t.link_pairs[p, 0], t.link_pairs[p, 1]
+        if types[a] > types[b]:  # the lower link type first, as the network was trained
+            a, b = b, a
+        type_a, type_b, margin = types[a], types[b], t.link_margin[p]
+        width = _input_width(t.keypoints.shape[1], t.frequencies.shape[0], 2)
+        _link_input(
+            frames[a], frames[b], t.keypoints[type_a], t.keypoints[type_b], t.frequencies, row
+        )
+    r = w.pending[kind]
+    for i in range(width):
+        w.x[kind, r, i] = row[i]
+    w.type_a[kind, r], w.type_b[kind, r] = type_a, type_b
+    w.owner[kind, r], w.margin[kind, r] = owner, margin
+    w.pending[kind] = r + 1
 
 
-@dataclass(frozen=True)
-class Ambiguous:
-    """One network's ambiguous pairs: input rows, link type(s), and their configurations."""
+@_jit
+def _settle(
+    t: KernelTables,
+    nets: KernelNets,
+    w: _Workspace,
+    q: np.ndarray,
+    owner: int,
+    lowest: np.ndarray,
+    stop: float,
+    relevant: float,
+    proven_offset: float,
+) -> bool:
+    """Configuration q (dof,): FK, broadphase and mid-phase, folding what the coverings settle
+    into lowest[owner] and queueing the ambiguous pairs for the networks (none if a pair proved
+    the configuration colliding: they answer their ub then). True as soon as a settled value
+    is ≤ `stop` (the rest is skipped). Pairs whose outer coverings are provably farther than
+    `relevant` are skipped too: the clearance stays exact wherever it is ≤ `relevant`."""
+    if lowest[owner] <= stop:
+        return True
+    frames, centres = w.frames, w.centres
+    _frames_one(
+        q,
+        t.parent,
+        t.column,
+        t.kind,
+        t.parts,
+        t.base,
+        t.moving_global,
+        t.base_global,
+        frames,
+        w.moving,
+        w.joint,
+    )
+    links = frames.shape[0]
+    for g in range(links):
+        f, local = frames[g], t.link_centre[g]
+        for a in range(3):
+            centres[g, a] = f[a, 0] * local[0] + f[a, 1] * local[1] + f[a, 2] * local[2] + f[a, 3]
+    coverings = (t.outer_centres, t.outer_radii, t.inner_centres, t.inner_radii)
+    obstacles = (t.obstacle_position, t.obstacle_rotation, t.obstacle_half, t.obstacle_radius)
+    types = t.link_type
+    proven = False
+    count = 0
+    for r in range(t.flat_pairs.shape[0]):  # every kind of pair in one flat loop
+        first, second = t.flat_pairs[r, 2], t.flat_pairs[r, 3]
+        gap2 = (
+            (centres[first, 0] - centres[second, 0]) ** 2
+            + (centres[first, 1] - centres[second, 1]) ** 2
+            + (centres[first, 2] - centres[second, 2]) ** 2
+        )
+        if gap2 >= t.flat_reach2[r]:
+            continue
+        kind, p = t.flat_pairs[r, 0], t.flat_pairs[r, 1]
+        margin = t.box_margin if kind == 0 else t.ball_margin if kind == 1 else t.link_margin
+        g, other = first, second if kind == 2 else second - links
+        ub = np.inf
+        if t.has_bounds:
+            # The outer coverings lie within `outer_reach` of the link's centre, so the
+            # centre's distance bounds the pair's lb from below: a far pair needs no more.
+            if kind == 0:
+                near = _box_gap(
+                    centres[g], t.obstacle_rotation[other], centres[second], t.obstacle_half[other]
+                )
+            else:
+                near = math.sqrt(gap2) - (t.obstacle_radius[other] if kind == 1 else 0.0)
+            near -= t.outer_reach[g] + (t.outer_reach[other] if kind == 2 else 0.0)
+            if near - margin[p] > relevant:
+                continue
+            type_b = types[other] if kind == 2 else 0
+            frame_b = frames[other] if kind == 2 else frames[g]
+            lb, ub = _bounds(
+                frames[g], types[g], frame_b, type_b, other, kind, coverings, obstacles, w.spheres
+            )
+            value = np.inf
+            if lb > 0.0:
+                value = lb - margin[p]
+            elif ub < 0.0:
+                value = ub - proven_offset - margin[p]
+                proven = True
+            if value < np.inf:
+                lowest[owner] = min(lowest[owner], value)
+                if value <= stop:
+                    return True
+                continue
+        w.pair_kind[count], w.pair_index[count], w.pair_ub[count] = kind, p, ub
+        count += 1
+    for r in range(count):
+        kind, p = w.pair_kind[r], w.pair_index[r]
+        if proven:  # a configuration proved colliding asks no network: its pairs answer ub
+            margin = t.box_margin if kind == 0 else t.ball_margin if kind == 1 else t.link_margin
+            lowest[owner] = min(lowest[owner], w.pair_ub[r] - margin[p])
+        else:
+            _queue(t, nets, w, kind, p, owner, lowest)
+    return lowest[owner] <= stop
 
-    x: torch.Tensor
-    types: torch.Tensor  # (m,) or (m, 2) for link pairs
-    rows: torch.Tensor
-    margin: torch.Tensor  # (m,) float32, the pairs' term margins (metres)
+
+@_jit
+def _chunk(
+    t: KernelTables,
+    nets: KernelNets,
+    w: _Workspace,
+    q: np.ndarray,
+    lowest: np.ndarray,
+    stop: float,
+    relevant: float,
+    max_distance: float,
+    proven_offset: float,
+) -> int:
+    """Clearances of configurations q (c, dof) into lowest[:c]: exact where ≤ `relevant`
+    (above it: above it). Returns the first configuration found at or below `stop` as soon
+    as the coverings settle one there (the rest of the chunk is then not computed), else −1
+    (every value computed, networks included)."""
+    for i in range(q.shape[0]):
+        lowest[i] = max_distance
+        if _settle(t, nets, w, q[i], i, lowest, stop, relevant, proven_offset):
+            w.pending[:] = 0
+            return i
+    for kind in range(3):
+        _flush(nets, kind, w, lowest)
+    return -1
+
+
+def compiled(tables: KernelTables, nets: KernelNets) -> Any:
+    """A model's tables and networks in one numba container: a compiled call then unboxes one
+    object instead of ~60 arrays, which cost ~20 µs a call (a batch-1 call's whole budget)."""
+    holder = typed.List()
+    holder.append((tables, nets))
+    return holder
+
+
+@_jit
+def _clearances(model: Any, q: np.ndarray, max_distance: float, proven_offset: float) -> np.ndarray:
+    t, nets = model[0]
+    w = _workspace(t, nets)
+    out = np.empty(q.shape[0])
+    rows = np.empty((min(CHUNK_ROWS, q.shape[0]), q.shape[1]))
+    for start in range(0, q.shape[0], CHUNK_ROWS):
+        end = min(start + CHUNK_ROWS, q.shape[0])
+        for i in range(start, end):  # read as float32, as the model reads its input
+            for j in range(q.shape[1]):
+                rows[i - start, j] = np.float32(q[i, j])
+        _chunk(
+            t,
+            nets,
+            w,
+            rows[: end - start],
+            out[start:end],
+            -np.inf,
+            np.inf,
+            max_distance,
+            proven_offset,
+        )
+    return out
+
+
+@_jit
+def _probabilities(
+    model: Any, q: np.ndarray, logit_metres: float, max_distance: float, proven_offset: float
+) -> np.ndarray:
+    """P(collision) = sigmoid(−clearance / logit_metres) in float32, as the torch path does."""
+    clearance = _clearances(model, q, max_distance, proven_offset)
+    out = np.empty(q.shape[0], dtype=np.float32)
+    scale = np.float32(logit_metres)
+    for i in range(q.shape[0]):
+        logit = -np.float32(clearance[i]) / scale
+        out[i] = np.float32(1.0) / (np.float32(1.0) + np.exp(-logit))
+    return out
 
 
 PARALLEL_MIN_ROWS = 256
@@ -533,121 +721,48 @@ def _pool() -> ThreadPoolExecutor:
     return _POOL[0]
 
 
-_Found = dict[str, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]
-"""Per network: input rows, link type(s), configurations and term margins of its pairs."""
+def _split(compute: Any, q: np.ndarray, threads: int, *args: float) -> np.ndarray:
+    """`compute(part, *args)` over q, split across up to `threads` threads for a large batch
+    (the compiled code releases the GIL)."""
+    parts = max(1, min(threads, len(q) // PARALLEL_MIN_ROWS))
+    if parts == 1:
+        return compute(q, *args)
+    done = _pool().map(lambda part: compute(part, *args), np.array_split(q, parts))
+    return np.concatenate(list(done))
 
 
-def certain_and_ambiguous(
-    tables: KernelTables,
+def clearances(
+    model: Any,
     q: np.ndarray,
     max_distance: float,
     proven_offset: float,
     threads: int = 1,
-) -> tuple[torch.Tensor, dict[str, Ambiguous]]:
-    """The mid-phase's clearance per configuration (n,) and each network's ambiguous pairs
-    (a pair proved penetrating answers its ub less `proven_offset`,
-    models.links.settled_values); a large batch is split across up to `threads` threads
-    (the compiled code releases the GIL)."""
-    q64 = np.ascontiguousarray(q, dtype=np.float64)
-    parts = max(1, min(threads, len(q64) // PARALLEL_MIN_ROWS))
-    if parts == 1:
-        certain, found = _one_pass(tables, q64, max_distance, proven_offset)
-    else:
-        chunks = np.array_split(q64, parts)
-        done = list(
-            _pool().map(lambda part: _one_pass(tables, part, max_distance, proven_offset), chunks)
-        )
-        offsets = np.cumsum([0] + [len(chunk) for chunk in chunks])
-        certain = np.concatenate([part[0] for part in done])
-        found = {
-            name: (
-                np.concatenate([part[1][name][0] for part in done]),
-                np.concatenate([part[1][name][1] for part in done]),
-                np.concatenate(
-                    [p[1][name][2] + at for p, at in zip(done, offsets[:-1], strict=True)]
-                ),
-                np.concatenate([part[1][name][3] for part in done]),
-            )
-            for name in done[0][1]
-        }
-    ambiguous = {
-        name: Ambiguous(*(torch.from_numpy(array) for array in arrays))
-        for name, arrays in found.items()
-    }
-    return torch.from_numpy(certain.astype(np.float32)), ambiguous
-
-
-def _one_pass(
-    tables: KernelTables, q64: np.ndarray, max_distance: float, proven_offset: float
-) -> tuple[np.ndarray, _Found]:
-    """`certain_and_ambiguous` of one part of a batch, as numpy arrays."""
-    t = tables
-    frames = _frames(
-        q64,
-        t.parent,
-        t.column,
-        t.kind,
-        t.parts,
-        t.base,
-        t.moving_global,
-        t.base_global,
-        t.link_type.shape[0],
+) -> np.ndarray:
+    """Each configuration's clearance (n,) float64 under `model` (`compiled`), in metres, at
+    most `max_distance` (a pair proved penetrating answers its ub less `proven_offset`,
+    models.links.settled_values), from rows q (n, dof) read as float32, as the model does."""
+    rows = np.ascontiguousarray(q)
+    return _split(
+        lambda part, *a: _clearances(model, part, *a), rows, threads, max_distance, proven_offset
     )
-    certain = np.full(q64.shape[0], max_distance)
-    proven = np.zeros(q64.shape[0], dtype=np.bool_)
-    centres = _centres(frames, t.link_centre)
-    coverings = (t.outer_centres, t.outer_radii, t.inner_centres, t.inner_radii)
-    obstacles = (t.obstacle_position, t.obstacle_rotation, t.obstacle_half, t.obstacle_radius)
-    sweeps = {
-        "box": (t.box_pairs, t.box_reach2, t.box_margin, 0),
-        "sphere": (t.ball_pairs, t.ball_reach2, t.ball_margin, 1),
-        "link": (t.link_pairs, t.link_reach2, t.link_margin, 2),
-    }
-    swept = {
-        name: _sweep(
-            frames,
-            centres,
-            t.link_type,
-            pairs,
-            reach2,
-            margin,
-            kind,
-            t.has_bounds,
-            coverings,
-            obstacles,
-            certain,
-            proven,
-            proven_offset,
-        )
-        for name, (pairs, reach2, margin, kind) in sweeps.items()
-    }
-    found: _Found = {}
-    for name, (candidates, upper) in swept.items():
-        # A configuration proven colliding asks no network: its ambiguous pairs answer their
-        # ub, less their margin, as in models.links.LinksHead.pair_values.
-        skipped = proven[candidates[:, 0]]
-        margins = sweeps[name][2][candidates[:, 1]]
-        np.minimum.at(certain, candidates[skipped, 0], upper[skipped] - margins[skipped])
-        pairs_found = candidates[~skipped]
-        if name == "link":
-            x, kinds = _link_features(
-                frames, pairs_found, t.link_pairs, t.link_type, t.keypoints, t.frequencies
-            )
-        else:
-            box = name == "box"
-            pairs = t.box_pairs if box else t.ball_pairs
-            freqs = t.frequencies if box else t.sphere_frequencies
-            x, kinds = _obstacle_features(
-                frames,
-                pairs_found,
-                pairs,
-                t.link_type,
-                t.keypoints,
-                freqs,
-                *obstacles,
-                t.obstacle_cube,
-                box,
-            )
-        margin = margins[~skipped].astype(np.float32)
-        found[name] = (x, kinds, pairs_found[:, 0].copy(), margin)
-    return certain, found
+
+
+def probabilities(
+    model: Any,
+    q: np.ndarray,
+    logit_metres: float,
+    max_distance: float,
+    proven_offset: float,
+    threads: int = 1,
+) -> np.ndarray:
+    """P(collision) (n,) float32 of rows q (n, dof) under `model`: `clearances` through the
+    model's logit, −clearance / `logit_metres`, and a sigmoid — numpy in and out."""
+    rows = np.ascontiguousarray(q)
+    return _split(
+        lambda part, *a: _probabilities(model, part, *a),
+        rows,
+        threads,
+        logit_metres,
+        max_distance,
+        proven_offset,
+    )

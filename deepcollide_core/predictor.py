@@ -166,6 +166,12 @@ class Predictor:
             raise InvalidInput(
                 f"configurations must have shape (n, {self.dof}) with n >= 1, got {array.shape}"
             )
+        # One pass for the usual case: NaN and ±inf fail a comparison too, so only a bad
+        # request pays for telling them apart.
+        if (
+            (array >= self.lower - LIMIT_TOLERANCE) & (array <= self.upper + LIMIT_TOLERANCE)
+        ).all():
+            return array.astype(np.float32)
         bad = ~np.isfinite(array)
         if bad.any():
             row, joint = np.argwhere(bad)[0]
@@ -188,6 +194,8 @@ class Predictor:
         """
         rows = np.asarray(q, dtype=np.float32) if validated else self.validate(q)
         module = self.safety_module if safety else self.module
+        if self.device == "cpu" and isinstance(module, FastLinks) and module.compiled is not None:
+            return module.probability(rows)  # the compiled pass, numpy in and out
         return predict_proba(module, rows, device=self.device, batch_size=None)
 
     def decide(
@@ -234,6 +242,7 @@ class Predictor:
             )
         self.validate(array.reshape(-1, self.dof))  # endpoints in limits ⇒ every point is
         cut = threshold_for(self.operating_points, safety, threshold, f"model {self.model_id}")
+        uncertified = None if safety is None else self.uncertified_terms(safety)
         module = self.safety_module if safety is not None else self.module
         if self.device == "cpu" and isinstance(module, FastLinks) and 0.0 < cut < 1.0:
             steps = intervals_within(array, resolution, max_points)
@@ -245,13 +254,13 @@ class Predictor:
                 earliest,
             )
             if walk is not None:
-                return self._walked(array, steps, walk, cut, earliest)
+                return self._walked(array, steps, walk, cut, earliest, uncertified)
         points = interpolate(array, resolution, max_points)
         q = points.q.astype(np.float32)
         probability = self.predict_proba(q, validated=True, safety=safety is not None)
         answer = self.decide(q, probability, cut, verify)
         free, first = summarise(points, answer.collision)
-        return SegmentAnswer(free, first, len(q), int(answer.verified.sum()), cut)
+        return SegmentAnswer(free, first, len(q), int(answer.verified.sum()), cut, uncertified)
 
     def _clearance_band(self) -> tuple[float, float]:
         """Verified mode's band as clearances (metres): P in [lower, upper] ⇔ clearance in
@@ -264,14 +273,20 @@ class Predictor:
         return low, high
 
     def _walked(
-        self, segments: np.ndarray, steps: np.ndarray, walk: EdgeWalk, cut: float, earliest: bool
+        self,
+        segments: np.ndarray,
+        steps: np.ndarray,
+        walk: EdgeWalk,
+        cut: float,
+        earliest: bool,
+        uncertified: list[str] | None,
     ) -> SegmentAnswer:
         """The answer of a compiled edge walk, PyBullet deciding its uncertain points (in the
         order walked, or by fraction with `earliest`), each edge stopping at its first exact
         collision."""
         hit = walk.hit.copy()
         verified = 0
-        for edge in np.unique(walk.uncertain[:, 0]):
+        for edge in np.unique(walk.uncertain[:, 0]) if len(walk.uncertain) else ():
             indices = walk.uncertain[walk.uncertain[:, 0] == edge, 1]
             if hit[edge] >= 0:
                 indices = indices[indices < hit[edge]]
@@ -284,7 +299,7 @@ class Predictor:
                     break
         fraction = (hit / steps).tolist()
         first = [None if h < 0 else f for h, f in zip(hit.tolist(), fraction, strict=True)]
-        return SegmentAnswer(hit < 0, first, walk.checked, verified, cut)
+        return SegmentAnswer(hit < 0, first, walk.checked, verified, cut, uncertified)
 
     def logit_gradient(self, q: Any) -> tuple[np.ndarray, np.ndarray]:
         """(collision logits (n,), d logit / dq (n, dof)) for rows of `q`, by autograd through

@@ -247,9 +247,10 @@ def test_fast_path_answers_as_the_model(trained: tuple[Registry, str]) -> None:
         assert float(((bf16 > 0) == (reference > 0)).float().mean()) > 0.995
 
 
-def test_per_configuration_pass_equals_the_batch_passes(trained: tuple[Registry, str]) -> None:
-    """The edge walk's per-configuration clearance is the compiled batch pass's and the torch
-    pass's within 1e-5 m (positions in float64, products in float32 in all three)."""
+def test_compiled_pass_equals_the_torch_pass(trained: tuple[Registry, str]) -> None:
+    """The compiled CPU pass (what serves, certifies and walks edges) is the torch pass
+    (GPUs, gradients) within 1e-5 m of clearance, with and without term margins, whole and
+    split across threads."""
     registry, model_id = trained
     tensors, manifest = registry.load_model(model_id)
     model = import_model(tensors, manifest.architecture)
@@ -258,14 +259,14 @@ def test_per_configuration_pass_equals_the_batch_passes(trained: tuple[Registry,
     q32 = torch.from_numpy(q).float()
     for margins in (False, True):
         fast = FastLinks(model, margins=margins).eval()
-        assert fast.tables is not None and fast.nets is not None
-        walked = linkedges.clearances(fast.tables, fast.nets, q, MAX_DISTANCE, PROVEN_OFFSET)
+        assert fast.compiled is not None
+        compiled = linkskernel.clearances(fast.compiled, q, MAX_DISTANCE, PROVEN_OFFSET)
+        split = linkskernel.clearances(fast.compiled, q, MAX_DISTANCE, PROVEN_OFFSET, 2)
         with torch.no_grad():
-            compiled = fast.compiled_clearance(q32).double().numpy()
             eager = fast.clearance(q32).double().numpy()
-        np.testing.assert_allclose(walked, compiled, atol=1e-5)
-        np.testing.assert_allclose(walked, eager, atol=1e-5)
-        assert (walked < MAX_DISTANCE).mean() > 0.2  # the rows reach pairs, not just the cap
+        np.testing.assert_allclose(compiled, eager, atol=1e-5)
+        np.testing.assert_array_equal(split, compiled)
+        assert (compiled < MAX_DISTANCE).mean() > 0.2  # the rows reach pairs, not just the cap
 
 
 def test_rake_visits_every_point_once_spread_out_first() -> None:
@@ -372,13 +373,13 @@ def test_configurations_proven_colliding_ask_no_network(trained: tuple[Registry,
         assert bool((answer[proven] < clearance_of_probability(0.9999)).all())
         assert bool((answer[~proven] > -PROVEN_OFFSET).all())
         fast = FastLinks(model)
-        assert fast.tables is not None
-        certain, kernel = linkskernel.certain_and_ambiguous(
-            fast.tables, q[:60].numpy(), MAX_DISTANCE, PROVEN_OFFSET, 1
+        assert fast.compiled is not None
+        compiled = linkskernel.clearances(
+            fast.compiled, q[:60].numpy(), MAX_DISTANCE, PROVEN_OFFSET
         )
-        torch.testing.assert_close(certain[proven[:60]], answer[:60][proven[:60]])
-        asked_rows = torch.cat([found.rows for found in kernel.values()])
-        assert len(asked_rows) and not proven[:60][asked_rows].any()
+        torch.testing.assert_close(  # the compiled pass answers them as settled too
+            torch.from_numpy(compiled[proven[:60].numpy()]).float(), answer[:60][proven[:60]]
+        )
 
 
 def test_compiled_pass_splits_batches_in_a_forked_child(trained: tuple[Registry, str]) -> None:
@@ -388,18 +389,16 @@ def test_compiled_pass_splits_batches_in_a_forked_child(trained: tuple[Registry,
     registry, model_id = trained
     tensors, manifest = registry.load_model(model_id)
     fast = FastLinks(import_model(tensors, manifest.architecture))
-    assert fast.tables is not None
-    tables = fast.tables
+    assert fast.compiled is not None
+    model = fast.compiled
     q = np.random.default_rng(10).uniform(
         manifest.joint_limits.lower, manifest.joint_limits.upper, (2000, manifest.dof)
     )
-    reference, _ = linkskernel.certain_and_ambiguous(
-        tables, q, MAX_DISTANCE, PROVEN_OFFSET, 2
-    )  # pool made
+    reference = linkskernel.clearances(model, q, MAX_DISTANCE, PROVEN_OFFSET, 2)  # pool
 
     def child() -> None:
-        again, _ = linkskernel.certain_and_ambiguous(tables, q, MAX_DISTANCE, PROVEN_OFFSET, 2)
-        os._exit(0 if torch.equal(again, reference) else 1)
+        again = linkskernel.clearances(model, q, MAX_DISTANCE, PROVEN_OFFSET, 2)
+        os._exit(0 if np.array_equal(again, reference) else 1)
 
     process = multiprocessing.get_context("fork").Process(target=child)
     process.start()
