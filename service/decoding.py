@@ -29,9 +29,11 @@ def located(exc: ValidationError, where: str) -> Exception:
     )
 
 
-def _check_npy_size(body: bytes) -> None:
-    """Refuse a .npy whose header announces more data than the body holds *before* numpy
-    allocates it: a 60-byte header can claim terabytes (a MemoryError, i.e. a 500)."""
+def _npy_array(body: bytes) -> np.ndarray:
+    """The array that `.npy` bytes hold, a read-only view of them: the header is read once and
+    checked against the data that follows before anything is allocated (a 60-byte header can
+    claim terabytes: a MemoryError, i.e. a 500), and object arrays are refused, never
+    unpickled."""
     stream = io.BytesIO(body)
     try:
         version = np.lib.format.read_magic(stream)
@@ -40,18 +42,21 @@ def _check_npy_size(body: bytes) -> None:
             if version == (1, 0)
             else np.lib.format.read_array_header_2_0
         )
-        shape, _, dtype = read_header(stream)
+        shape, fortran_order, dtype = read_header(stream)
     except (ValueError, OSError, EOFError, SyntaxError) as exc:
         raise input_error(["body"], f"body is not a .npy array: {exc}") from None
     if dtype.hasobject:
         raise input_error(["body"], "body is a pickled object array; pickles are never loaded")
-    announced = int(np.prod(shape, dtype=np.float64)) * dtype.itemsize
-    if announced != len(body) - stream.tell():
+    count = int(np.prod(shape, dtype=np.float64))
+    announced, offset = count * dtype.itemsize, stream.tell()
+    if announced != len(body) - offset:
         raise input_error(
             ["body"],
             f"body is not a .npy array: its header announces shape {shape} ({announced} bytes) "
-            f"but {len(body) - stream.tell()} bytes of data follow",
+            f"but {len(body) - offset} bytes of data follow",
         )
+    data = np.frombuffer(body, dtype=dtype, count=count, offset=offset)
+    return data.reshape(shape[::-1]).T if fortran_order else data.reshape(shape)
 
 
 def load_npy(
@@ -63,16 +68,12 @@ def load_npy(
 ) -> np.ndarray:
     """An array of `ndim` dimensions (the first non-empty) from `.npy` bytes, of a numpy
     dtype kind in `kinds` (`"f"`: float32/float64 only); a 422 at `loc` naming the expected
-    `shape` otherwise. Never unpickles."""
+    `shape` otherwise. Never unpickles; read-only (a view of `body`, not a copy)."""
     where = list(loc)
     try:
-        _check_npy_size(body)
+        array = _npy_array(body)
     except RequestValidationError as exc:
         raise RequestValidationError([{**e, "loc": tuple(where)} for e in exc.errors()]) from None
-    try:
-        array = np.load(io.BytesIO(body), allow_pickle=False)
-    except (ValueError, OSError, EOFError) as exc:
-        raise input_error(where, f"not a .npy array: {exc}") from None
     floats = array.dtype.kind == "f" and array.itemsize in (4, 8)
     if array.dtype.kind not in kinds or (kinds == "f" and not floats):
         wanted = "float32 or float64" if kinds == "f" else "numbers"

@@ -55,7 +55,8 @@ def test_json_and_binary_predictions_agree_with_the_predictor(
     np.testing.assert_allclose(answer["probability"], expected, atol=1e-6)
     assert answer["collision"] == (expected >= 0.5).tolist()
 
-    for array in (q, q.astype(np.float32)):
+    # Fortran order and big-endian floats: the header's layout, read once (service.decoding)
+    for array in (q, q.astype(np.float32), np.asfortranarray(q), q.astype(">f8")):
         binary = client.post(
             "/predict",
             content=npy(array),
