@@ -7,7 +7,8 @@ configurations per forward pass.
 
 from __future__ import annotations
 
-from collections import defaultdict, deque
+from collections import deque
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -32,6 +33,25 @@ LATENCY_BUCKETS_S = (
 BATCH_REQUEST_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 128, 256, 512, 1024)
 BATCH_CONFIGURATION_BUCKETS = (1, 16, 256, 1024, 4096, 16_384, 65_536, 262_144)
 PERCENTILES = (50, 95, 99)
+
+
+@dataclass
+class _Series:
+    """One (model, device)'s labelled children of the collectors, looked up once (`labels()`
+    takes a lock and builds a key per call: nine of them cost more than the rest of the
+    bookkeeping of a batch-1 request), and its counts and latency window for `serving`."""
+
+    request_seconds: Histogram
+    queue_wait_seconds: Histogram
+    compute_seconds: Histogram
+    batch_requests: Histogram
+    batch_configurations: Histogram
+    predicted_configurations: Counter
+    verified_configurations: Counter
+    latencies_ms: deque[float]
+    requests: int = 0
+    configurations: int = 0
+    verified: int = 0
 
 
 class ServiceMetrics:
@@ -94,20 +114,33 @@ class ServiceMetrics:
             registry=self.registry,
         )
         self._window = latency_window
-        self._latencies_ms: dict[tuple[str, str], deque[float]] = defaultdict(
-            lambda: deque(maxlen=self._window)
-        )
-        self._requests: dict[tuple[str, str], int] = defaultdict(int)
-        self._configurations: dict[tuple[str, str], int] = defaultdict(int)
-        self._verified: dict[tuple[str, str], int] = defaultdict(int)
+        self._series: dict[tuple[str, str], _Series] = {}
+
+    def _of(self, model_id: str, device: str) -> _Series:
+        """The (model, device)'s series, made on first use."""
+        key = (model_id, device)
+        series = self._series.get(key)
+        if series is None:
+            series = self._series[key] = _Series(
+                request_seconds=self.request_seconds.labels(*key),
+                queue_wait_seconds=self.queue_wait_seconds.labels(*key),
+                compute_seconds=self.compute_seconds.labels(*key),
+                batch_requests=self.batch_requests.labels(*key),
+                batch_configurations=self.batch_configurations.labels(*key),
+                predicted_configurations=self.predicted_configurations.labels(*key),
+                verified_configurations=self.verified_configurations.labels(*key),
+                latencies_ms=deque(maxlen=self._window),
+            )
+        return series
 
     def observe_batch(
         self, model_id: str, device: str, requests: int, configurations: int, compute_s: float
     ) -> None:
         """One forward pass of the micro-batcher."""
-        self.batch_requests.labels(model_id, device).observe(requests)
-        self.batch_configurations.labels(model_id, device).observe(configurations)
-        self.compute_seconds.labels(model_id, device).observe(compute_s)
+        series = self._of(model_id, device)
+        series.batch_requests.observe(requests)
+        series.batch_configurations.observe(configurations)
+        series.compute_seconds.observe(compute_s)
 
     def observe_request(
         self,
@@ -119,34 +152,34 @@ class ServiceMetrics:
         verified: int = 0,
     ) -> None:
         """One answered predict request (`verified`: rows PyBullet re-checked)."""
-        self.request_seconds.labels(model_id, device).observe(latency_s)
-        self.verified_configurations.labels(model_id, device).inc(verified)
-        self._verified[(model_id, device)] += verified
-        self.queue_wait_seconds.labels(model_id, device).observe(queue_wait_s)
-        self.predicted_configurations.labels(model_id, device).inc(configurations)
-        key = (model_id, device)
-        self._latencies_ms[key].append(latency_s * 1e3)
-        self._requests[key] += 1
-        self._configurations[key] += configurations
+        series = self._of(model_id, device)
+        series.request_seconds.observe(latency_s)
+        series.queue_wait_seconds.observe(queue_wait_s)
+        series.predicted_configurations.inc(configurations)
+        series.verified_configurations.inc(verified)
+        series.latencies_ms.append(latency_s * 1e3)
+        series.requests += 1
+        series.configurations += configurations
+        series.verified += verified
 
     def serving(self, model_id: str) -> dict[str, Any]:
         """The `serving` block of `GET /models/{id}/metrics` (percentiles null before traffic)."""
-        keys = [key for key in self._requests if key[0] == model_id]
+        keys = sorted(key for key in self._series if key[0] == model_id)
+        mine = [(key[1], self._series[key]) for key in keys]
         by_device = {
             device: {
-                "requests": self._requests[(model_id, device)],
-                "configurations": self._configurations[(model_id, device)],
-                "verified_configurations": self._verified[(model_id, device)],
-                "latency_ms": _percentiles(list(self._latencies_ms[(model_id, device)])),
+                "requests": series.requests,
+                "configurations": series.configurations,
+                "verified_configurations": series.verified,
+                "latency_ms": _percentiles(list(series.latencies_ms)),
             }
-            for _, device in sorted(keys)
+            for device, series in mine
         }
-        every = [ms for key in keys for ms in self._latencies_ms[key]]
         return {
-            "requests": sum(self._requests[key] for key in keys),
-            "configurations": sum(self._configurations[key] for key in keys),
-            "verified_configurations": sum(self._verified[key] for key in keys),
-            "latency_ms": _percentiles(every),
+            "requests": sum(series.requests for _, series in mine),
+            "configurations": sum(series.configurations for _, series in mine),
+            "verified_configurations": sum(series.verified for _, series in mine),
+            "latency_ms": _percentiles([ms for _, series in mine for ms in series.latencies_ms]),
             "by_device": by_device,
         }
 
