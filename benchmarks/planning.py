@@ -1,33 +1,43 @@
-"""Planning benchmark: our RRT-Connect on the paper's scenes, PyBullet or a model as its checker.
+"""Planning benchmark: OMPL planners on the paper's scenes, exact and learned checkers side by side.
 
-A checker is judged by the planner that uses it (../shared/reference/peers.md §2): a planner
-hunts for what the checker calls free, and asks about short chains of edges. Per seed (3 Kukas,
-25 obstacles, 21 DoF), `--queries` start/goal pairs, both collision-free by PyBullet and at
-least `MIN_DISTANCE` rad apart (Euclidean, joint space), are planned by
-`deepcollide_core.planning.rrt_connect` (step 1.5 rad Euclidean) with every oracle, each query
-with the same RRT seed and a `--budget` of CPU seconds:
+A checker is judged by the planner that uses it (../shared/reference/peers.md §2). Per seed
+(3 Kukas, 25 obstacles, 21 DoF), `--queries` start/goal pairs, both free by PyBullet and at
+least `MIN_DISTANCE` rad apart (Euclidean, joint space), are planned with every oracle as
+OMPL's state and motion validator (`deepcollide_core.planners`: one edge = one check), by
+two OMPL planners with the same `--budget` of CPU seconds per query:
 
-- `pybullet`: exact, early exit: each edge's points (`segments.interpolate` at
-  `EDGE_RESOLUTION`, the points the model's segment check answers) are labelled one at a time,
-  in order, and the first collision ends the call;
-- `model@0.5`, `model@safety` (the certified 0.995 operating point), `model+verify` (threshold
-  0.5, PyBullet re-checks the model's uncertain band): `Predictor.check_segments`.
+- `RRTConnect` (range `STEP` rad), its path then shortened by OMPL's path simplifier until the
+  same deadline (the simplifier checks its shortcuts with the same validator);
+- `AORRTC`, asymptotically optimal: it shortens its path until the budget is spent, so its
+  path length shows what a faster checker buys at equal time.
 
-Every returned path is re-checked by PyBullet at `RECHECK_RESOLUTION` rad. Per oracle and seed:
-queries solved, paths truly collision-free (of those solved), median and total planning CPU
-time and the total's ratio to PyBullet's on the same queries (failed queries count their whole
-budget, as they would in a planner), configurations per checker call. CPU time is
-`time.process_time()` in this one process: all of torch's threads count (`--threads`,
-default 1); PyBullet runs on one thread. The model is the one `POST /scenes` trains for the
-seed's scene without a `model` or `dataset` block — the same request as precision.py's
-default-dataset row, so in the shared registry (benchmarks/out/registry) precision.py's models
-are reused and nothing is retrained; `--kind`, `--train`, `--test` train another (through
-`pipeline.run_training`, reused on a re-run), or `--model-id` (one per seed) names existing
-models in `--registry`.
+Oracles, every edge checked at `EDGE_RESOLUTION` rad per joint (the points of
+`segments.interpolate`, which `/predict/segments` answers):
 
-    python benchmarks/planning.py             # seeds 0–2, 30 queries, 5 s: ~15 min on 2 cores
-                                              # with precision.py's models (+ their training)
-    python benchmarks/planning.py --quick     # seed 0, 4 queries, 2 s, 3k labels: a smoke run
+- `pybullet`: exact, early exit: the points labelled one at a time, in order, until one collides;
+- `coal`: exact on the same convex hulls and margin PyBullet collides, Coal's broadphase and
+  GJK, the library's forward kinematics (once per edge), early exit;
+- `spheres`: the geometric `spheres` kind (precision.py's "spheres (margin 0)");
+- `model@0.5`, `model@safety` (the certified 0.995 level), `model+verify` (0.5, PyBullet
+  re-checks the model's uncertain band): the default model (`POST /scenes` without a `model`
+  or `dataset` block: precision.py's "deepcollide-links, default dataset"), one
+  `Predictor.check_segments` call per edge.
+
+Every returned path is re-checked by PyBullet every `RECHECK_RESOLUTION` rad. Per oracle,
+planner and seed: queries solved, of PyBullet's solved, paths truly collision-free (of those
+solved), RRTConnect's planning CPU time as a ratio to PyBullet's on the same queries (a
+failed query counts its whole budget) and its median, µs of CPU per edge check and edges per
+query, median path length and its ratio to PyBullet's on the queries both solved, start or goal
+called colliding. CPU time is `time.process_time()` of this one process: every torch thread
+counts (`--threads`, default 1); PyBullet and Coal run on one thread. OMPL's random seed is
+fixed (`OMPL_SEED`), so a run repeats up to where the CPU-time budget cuts it.
+
+The models come from the shared registry (benchmarks/out/registry): precision.py's are reused,
+missing ones trained here. `--quick` trains its own small ones (3k labels, the quick sphere fit).
+
+    python benchmarks/planning.py             # seeds 0–2, 30 queries, 5 s: ~1.5 h on 2 cores
+                                              # (+ training the models precision.py has not)
+    python benchmarks/planning.py --quick     # seed 0, 4 queries, 2 s, small models: ~5 min
 """
 
 from __future__ import annotations
@@ -38,24 +48,35 @@ import os
 import platform
 import statistics
 import sys
-import typing
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from ompl import util as ou
+from precision import requests as precision_requests
 
 from deepcollide_core.errors import DeepCollideError
 from deepcollide_core.labeling import label_options
 from deepcollide_core.pipeline import run_training
-from deepcollide_core.planning import EdgeChecker, dense_points, rrt_connect
+from deepcollide_core.planners import (
+    PLANNERS,
+    CoalEdges,
+    CoalWorld,
+    EdgeChecker,
+    ModelEdges,
+    PyBulletEdges,
+    plan,
+    recheck,
+    space_information,
+)
 from deepcollide_core.predictor import Predictor
 from deepcollide_core.registry import Registry
-from deepcollide_core.scene import GenerateSpec, Scene, generate_scene
-from deepcollide_core.segments import interpolate
+from deepcollide_core.scene import GenerateSpec, generate_scene
 from deepcollide_core.simulation import CollisionWorld
-from deepcollide_core.spec import ModelKind, TrainingRequest, resolve_scene
+from deepcollide_core.spec import TrainingRequest
 
 # isort: split
 # torch after deepcollide_core, whose import sets OMP_WAIT_POLICY=PASSIVE: spinning OpenMP
@@ -67,12 +88,15 @@ EDGE_RESOLUTION = 0.05
 """Largest joint step (rad) between the points an oracle checks along an edge (peers.md)."""
 RECHECK_RESOLUTION = 0.01
 """Largest joint step (rad) of the dense PyBullet re-check of a returned path."""
-MIN_DISTANCE = 10.0
-"""Least start–goal distance (rad, Euclidean over 21 joints): about the median distance of two
-uniform collision-free configurations of seed 0 (5–95 %: 7.9–12.0 rad)."""
+MIN_DISTANCE = 5.0
+"""Least start–goal distance (rad, Euclidean over 21 joints)."""
 STEP = 1.5
+"""The planners' range (rad, Euclidean): the longest edge they ask about."""
 SAFETY = 0.995
-ORACLES = ["pybullet", "model@0.5", "model@safety", "model+verify"]
+OMPL_SEED = 1
+ORACLES = ["pybullet", "coal", "spheres", "model@0.5", "model@safety", "model+verify"]
+MODELS = {"links": "deepcollide-links, default dataset", "spheres": "spheres (margin 0)"}
+"""The models the oracles need, by their precision.py row (shared registry, reused)."""
 
 
 @dataclass(frozen=True)
@@ -82,55 +106,54 @@ class Query:
     goal: np.ndarray
 
 
-class PyBulletEdges:
-    """Exact edges with early exit: the points of `segments.interpolate` (those the model's
-    segment check answers) labelled one at a time, in order, until the first collision; the
-    segments after it answer False unchecked (the planner keeps only the free prefix)."""
+class Timed(EdgeChecker):
+    """An oracle with the CPU time of its edge checks (not its state checks) added up."""
 
-    def __init__(self, world: CollisionWorld) -> None:
-        self.world = world
-        self.configurations = 0
-        self.verified = 0  # configurations PyBullet labelled: all of them
+    def __init__(self, inner: EdgeChecker) -> None:
+        super().__init__(inner.lower, inner.upper, inner.resolution)
+        self.inner = inner
+        self.edges = 0
+        self.edge_seconds = 0.0
 
-    def __call__(self, segments: np.ndarray) -> np.ndarray:
-        points = interpolate(segments, EDGE_RESOLUTION)
-        free = np.zeros(len(segments), dtype=bool)
-        for q, segment in zip(points.q, points.segment, strict=True):
-            self.configurations += 1
-            self.verified += 1
-            if self.world.label(q[None]).collision[0]:
-                return free
-            free[:segment] = True
-        free[:] = True
-        return free
+    def first_collision(self, start: np.ndarray, end: np.ndarray) -> float | None:
+        began = time.process_time()
+        hit = self.inner.first_collision(start, end)
+        self.edge_seconds += time.process_time() - began
+        self.edges += 1
+        return hit
+
+    def is_free(self, q: np.ndarray) -> bool:
+        return self.inner.is_free(q)
 
 
-class ModelEdges:
-    """A model's segment check at one operating point: all of a call's points in one batch."""
-
-    def __init__(self, predictor: Predictor, **options: Any) -> None:
-        self.predictor = predictor
-        self.options = options
-        self.configurations = 0
-        self.verified = 0
-
-    def __call__(self, segments: np.ndarray) -> np.ndarray:
-        answer = self.predictor.check_segments(segments, EDGE_RESOLUTION, **self.options)
-        self.configurations += answer.configurations
-        self.verified += answer.verified
-        return np.asarray(answer.free, dtype=bool)
-
-
-Oracle = PyBulletEdges | ModelEdges
+def model_requests(seed: int, quick: bool) -> dict[str, TrainingRequest]:
+    """The default model and the spheres checker of a seed: precision.py's rows, or with
+    `quick` small ones (3k labels, the quick sphere fit) that train in about a minute."""
+    if not quick:
+        rows = precision_requests(seed)
+        return {name: rows[row] for name, row in MODELS.items()}
+    scene = {"generate": {"robots": 3, "obstacles": 25, "seed": seed}}
+    small = {"train": 3_000, "test": 1_000, "seed": seed}
+    spheres = {"kind": "spheres", "params": {"fit": "quick"}}
+    return {
+        "links": TrainingRequest.model_validate({"scene": scene, "dataset": small}),
+        "spheres": TrainingRequest.model_validate(
+            {"scene": scene, "dataset": {**small, "train": 1_000}, "model": spheres}
+        ),
+    }
 
 
-def oracles(world: CollisionWorld, predictor: Predictor) -> dict[str, Callable[[], Oracle]]:
+def oracles(
+    world: CollisionWorld, coal: CoalWorld, links: Predictor, spheres: Predictor
+) -> dict[str, Callable[[], EdgeChecker]]:
     """A fresh, zero-counted checker per query, for each oracle name."""
     return {
-        "pybullet": lambda: PyBulletEdges(world),
-        "model@0.5": lambda: ModelEdges(predictor, threshold=0.5),
-        "model@safety": lambda: ModelEdges(predictor, safety=SAFETY),
-        "model+verify": lambda: ModelEdges(predictor, threshold=0.5, verify=True),
+        "pybullet": lambda: PyBulletEdges(world, EDGE_RESOLUTION),
+        "coal": lambda: CoalEdges(coal, EDGE_RESOLUTION),
+        "spheres": lambda: ModelEdges(spheres, EDGE_RESOLUTION),
+        "model@0.5": lambda: ModelEdges(links, EDGE_RESOLUTION),
+        "model@safety": lambda: ModelEdges(links, EDGE_RESOLUTION, safety=SAFETY),
+        "model+verify": lambda: ModelEdges(links, EDGE_RESOLUTION, verify=True),
     }
 
 
@@ -149,34 +172,38 @@ def make_queries(world: CollisionWorld, count: int, seed: int) -> list[Query]:
 
 
 def plan_one(
-    query: Query, seed: int, checker: EdgeChecker, budget: float, world: CollisionWorld
+    query: Query, planner: str, checker: Timed, budget: float, world: CollisionWorld
 ) -> dict[str, Any]:
-    """One query with one oracle, its path re-checked densely by PyBullet: a raw record."""
-    rng = np.random.default_rng([seed, query.index, 2])
-    result = rrt_connect(
+    """One query, one planner, one oracle; its path re-checked densely by PyBullet."""
+    si = space_information(checker)
+    result = plan(
+        si,
         query.start,
         query.goal,
-        world.lower,
-        world.upper,
-        checker,
-        rng=rng,
+        planner=planner,
+        budget=budget,
         step=STEP,
-        max_seconds=budget,
+        simplify=planner == "RRTConnect",
     )
+    solved = result.path is not None
     record: dict[str, Any] = {
         "query": query.index,
-        "solved": result.path is not None,
-        "endpoints_called_colliding": result.path is None and result.iterations == 0,
-        "seconds": result.seconds,
-        "iterations": result.iterations,
-        "checker_calls": result.checker_calls,
-        "edges_checked": result.edges_checked,
+        "planner": planner,
+        "status": result.status,
+        "solved": solved,
+        "endpoints_called_colliding": result.status in ("Invalid start", "Invalid goal"),
+        "seconds": result.seconds if solved else max(result.seconds, budget),
+        "edges": checker.edges,
+        "edge_seconds": checker.edge_seconds,
+        "states": si.getStateValidityChecker().states,
+        "configurations": checker.inner.configurations,
+        "verified": checker.inner.verified,
     }
     if result.path is not None:
-        labels = world.label(dense_points(result.path, RECHECK_RESOLUTION))
+        labels = recheck(result.path, world, RECHECK_RESOLUTION)
         record |= {
             "path_vertices": len(result.path),
-            "path_length_rad": float(np.linalg.norm(np.diff(result.path, axis=0), axis=1).sum()),
+            "path_length_rad": result.length,
             "dense_points": len(labels.collision),
             "colliding_dense_points": int(labels.collision.sum()),
             "max_penetration_m": float(labels.penetration.max()),
@@ -185,119 +212,110 @@ def plan_one(
     return record
 
 
-def model_for(seed: int, args: argparse.Namespace, index: int) -> tuple[Registry, str]:
-    """The given model of this seed (checked against its scene), or one trained here."""
-    if args.model_id:
-        registry = Registry(args.registry)
-        model_id = args.model_id[index]
-        trained_on = resolve_scene(registry.get_manifest(model_id).request.scene)
-        if trained_on != scene_of(seed):
-            raise SystemExit(f"model {model_id} was not trained on the seed-{seed} scene")
-        return registry, model_id
-    body: dict[str, Any] = {"scene": {"generate": {"robots": 3, "obstacles": 25, "seed": seed}}}
-    if args.kind is not None:
-        body["model"] = {"kind": args.kind}
-    sizes = {k: v for k, v in {"train": args.train, "test": args.test}.items() if v is not None}
-    if sizes:  # else the request a user sends without a dataset block (precision.py's too)
-        dataset = TrainingRequest.model_validate(body).dataset  # the kind's default dataset
-        body["dataset"] = dataset.model_dump() | {"seed": seed} | sizes
-    registry = Registry(args.registry)
-    model_id = run_training(TrainingRequest.model_validate(body), registry)
-    return registry, model_id
-
-
-def scene_of(seed: int) -> Scene:
-    return generate_scene(GenerateSpec(robots=3, obstacles=25, seed=seed))
-
-
 def run_oracle(
     name: str,
-    make: Callable[[], Oracle],
+    make: Callable[[], EdgeChecker],
     queries: list[Query],
-    seed: int,
     args: argparse.Namespace,
     world: CollisionWorld,
 ) -> list[dict[str, Any]]:
-    """One oracle on every query, or one `unavailable` record saying why it cannot answer."""
+    """One oracle on every query with every planner, or one `unavailable` record saying why
+    it cannot answer (a safety level the model cannot certify)."""
     try:
-        make()(np.stack([queries[0].start, queries[0].start])[None])  # also warms the model up
-    except DeepCollideError as error:  # e.g. a safety target the model cannot certify
-        return [{"seed": seed, "oracle": name, "unavailable": str(error)}]
+        make().first_collision(queries[0].start, queries[0].goal)  # also warms the model up
+    except DeepCollideError as error:
+        return [{"oracle": name, "unavailable": str(error)}]
     records = []
     for query in queries:
-        checker = make()
-        record = plan_one(query, seed, checker, args.budget, world)
-        counts = {"configurations": checker.configurations, "verified": checker.verified}
-        records.append({"seed": seed, "oracle": name, **record, **counts})
+        for planner in args.planners:
+            record = plan_one(query, planner, Timed(make()), args.budget, world)
+            records.append({"oracle": name, **record})
     return records
 
 
-def run_seed(seed: int, args: argparse.Namespace, index: int) -> list[dict[str, Any]]:
-    """Every oracle on this seed's queries; the raw records."""
-    registry, model_id = model_for(seed, args, index)
+def trained(registry: Registry, request: TrainingRequest) -> Predictor:
+    """The request's model from the registry, trained there first when missing."""
+    model_id = run_training(request, registry)
     manifest = registry.get_manifest(model_id)
     print(
-        f"seed {seed}: model {model_id} ({manifest.kind}, {manifest.sizes.train} train rows, "
+        f"  model {model_id} ({manifest.kind}, {manifest.sizes.train} train rows, "
         f"test accuracy {manifest.evaluation.accuracy:.4f})",
         flush=True,
     )
-    predictor = Predictor.load(registry, model_id, "cpu")
-    predictor.exact_labels((predictor.lower + predictor.upper)[None] / 2)  # opens verify's world
+    return Predictor.load(registry, model_id, "cpu")
+
+
+def run_seed(seed: int, args: argparse.Namespace) -> list[dict[str, Any]]:
+    """Every oracle on this seed's queries; the raw records."""
+    print(f"seed {seed}:", flush=True)
+    registry = Registry(args.registry)
+    models = {name: trained(registry, r) for name, r in model_requests(seed, args.quick).items()}
+    links = models["links"]
+    links.exact_labels((links.lower + links.upper)[None] / 2)  # opens verify's world
+    scene = generate_scene(GenerateSpec(robots=3, obstacles=25, seed=seed))
+    rule = label_options(links.manifest.request)  # the contacts that count for the model
     records: list[dict[str, Any]] = []
-    rule = label_options(manifest.request)  # the contacts that count for this model
-    with CollisionWorld(scene_of(seed), rule) as world:
+    with CollisionWorld(scene, rule) as world:
         queries = make_queries(world, args.queries, seed)
-        for name, make in oracles(world, predictor).items():
+        coal = CoalWorld(scene, rule)
+        for name, make in oracles(world, coal, links, models["spheres"]).items():
             if name in args.oracles:
-                mine = run_oracle(name, make, queries, seed, args, world)
+                mine = [{"seed": seed, **r} for r in run_oracle(name, make, queries, args, world)]
                 records += mine
-                print(f"  {name}: {progress(mine, pybullet_records(records))}", flush=True)
-    predictor.close()
-    for record in records:
-        record["model_id"] = model_id
+                for planner in args.planners:
+                    line = progress(mine, pybullet_records(records), planner)
+                    print(f"  {name}, {planner}: {line}", flush=True)
+    for predictor in models.values():
+        predictor.close()
     return records
 
 
-def progress(records: list[dict[str, Any]], exact: list[dict[str, Any]]) -> str:
+def progress(records: list[dict[str, Any]], exact: list[dict[str, Any]], planner: str) -> str:
     if "unavailable" in records[0]:
         return f"unavailable: {records[0]['unavailable']}"
-    cells = summary(records, exact)
-    return ", ".join(f"{column} {cell}" for column, cell in zip(COLUMNS[2:], cells, strict=True))
+    cells = summary([r for r in records if r["planner"] == planner], exact)
+    return ", ".join(f"{column} {cell}" for column, cell in zip(COLUMNS[3:], cells, strict=True))
 
 
 def summary(records: list[dict[str, Any]], baseline: list[dict[str, Any]]) -> list[str]:
-    """The table cells of one oracle's records (one seed or all); `baseline` is PyBullet's
-    records of the same queries, or empty when PyBullet did not run."""
+    """The table cells of one oracle's records with one planner (one seed or all);
+    `baseline`: PyBullet's records (any planner; matched by seed, query and planner)."""
+    base = {(r["seed"], r["query"], r["planner"]): r for r in baseline}
+    matched = [base.get((r["seed"], r["query"], r["planner"])) for r in records]
     solved = [r for r in records if r["solved"]]
-    free = sum(r["truly_free"] for r in solved)
     seconds = [r["seconds"] for r in records]
-    ratio, of_baseline = "–", "–"
-    if baseline:
-        base = {(r["seed"], r["query"]): r for r in baseline}
-        base_seconds = sum(base[(r["seed"], r["query"])]["seconds"] for r in records)
-        ratio = f"{sum(seconds) / base_seconds:.2f}×"
-        both = sum(base[(r["seed"], r["query"])]["solved"] for r in solved)
-        of_baseline = f"{both}/{sum(r['solved'] for r in baseline)}"
-    calls = sum(r["checker_calls"] for r in records)
-    configurations = sum(r["configurations"] for r in records)
-    verified = 100 * sum(r["verified"] for r in records) / max(configurations, 1)
+    edges = sum(r["edges"] for r in records)
+    lengths = [r["path_length_rad"] for r in solved]
+    ratio, of_baseline, length_ratio = "–", "–", "–"
+    if baseline and all(m is not None for m in matched):
+        pairs = [(r, m) for r, m in zip(records, matched, strict=True) if m is not None]
+        if records[0]["planner"] == "AORRTC":
+            ratio = "fixed budget"
+        else:
+            ratio = f"{sum(seconds) / sum(m['seconds'] for _, m in pairs):.2f}×"
+        both = [(r, m) for r, m in pairs if r["solved"] and m["solved"]]
+        of_baseline = f"{len(both)}/{sum(m['solved'] for _, m in pairs)}"
+        if both:
+            mine = sum(r["path_length_rad"] for r, _ in both)
+            length_ratio = f"{mine / sum(m['path_length_rad'] for _, m in both):.2f}×"
     return [
-        f"{100 * len(solved) / len(records):.0f} % ({len(solved)}/{len(records)})",
+        f"{len(solved)}/{len(records)}",
         of_baseline,
-        f"{free}/{len(solved)}",
-        f"{statistics.median(seconds):.2f}",
-        f"{sum(seconds):.1f}",
+        f"{sum(r['truly_free'] for r in solved)}/{len(solved)}",
         ratio,
-        f"{configurations / max(calls, 1):.1f}",
-        f"{verified:.1f} %",
+        f"{statistics.median(seconds):.2f}",
+        f"{1e6 * sum(r['edge_seconds'] for r in records) / max(edges, 1):.0f}",
+        f"{edges / len(records):.0f}",
+        f"{statistics.median(lengths):.1f}" if lengths else "–",
+        length_ratio,
         str(sum(r["endpoints_called_colliding"] for r in records)),
     ]
 
 
 COLUMNS = [
-    "seed", "oracle", "queries solved", "of PyBullet's solved",
-    "paths truly collision-free (of solved)", "median CPU s", "total CPU s",
-    "CPU time vs PyBullet", "configurations per call", "configurations PyBullet labelled",
+    "seed", "oracle", "planner", "queries solved", "of PyBullet's solved",
+    "paths truly collision-free (of solved)", "CPU time vs PyBullet", "median CPU s",
+    "µs per edge", "edges per query", "median path length (rad)", "path length vs PyBullet",
     "start/goal called colliding",
 ]  # fmt: skip
 
@@ -306,23 +324,24 @@ def pybullet_records(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return [r for r in records if r["oracle"] == "pybullet" and "unavailable" not in r]
 
 
-def table(records: list[dict[str, Any]], seeds: list[int]) -> str:
-    """Markdown: one row per seed and oracle, then all seeds together when there are several."""
+def table(records: list[dict[str, Any]], seeds: list[int], planners: list[str]) -> str:
+    """Markdown: one row per seed, planner and oracle, then all seeds together when several."""
     lines = ["| " + " | ".join(COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
     groups = [(str(s), [s]) for s in seeds] + ([("all", seeds)] if len(seeds) > 1 else [])
     for label, members in groups:
         mine = [r for r in records if r["seed"] in members]
         exact = pybullet_records(mine)
-        for name in ORACLES:
-            rows = [r for r in mine if r["oracle"] == name]
-            if not rows:
-                continue
-            if any("unavailable" in r for r in rows):
-                reason = next(r["unavailable"] for r in rows if "unavailable" in r)
-                cells = [f"unavailable: {reason}"] + [""] * (len(COLUMNS) - 3)
-            else:
-                cells = summary(rows, exact)
-            lines.append(f"| {label} | {name} | " + " | ".join(cells) + " |")
+        for planner in planners:
+            for name in ORACLES:
+                rows = [r for r in mine if r["oracle"] == name]
+                if not rows:
+                    continue
+                if any("unavailable" in r for r in rows):
+                    reason = next(r["unavailable"] for r in rows if "unavailable" in r)
+                    cells = [f"unavailable: {reason}"] + [""] * (len(COLUMNS) - 4)
+                else:
+                    cells = summary([r for r in rows if r["planner"] == planner], exact)
+                lines.append(f"| {label} | {name} | {planner} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -332,48 +351,43 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--queries", type=int, default=30)
     parser.add_argument("--budget", type=float, default=5.0, help="CPU seconds per query")
     parser.add_argument("--oracles", nargs="+", default=ORACLES, choices=ORACLES)
-    parser.add_argument("--train", type=int, help="labels to train on (default: the kind's)")
-    parser.add_argument("--test", type=int, help="test labels (default: the kind's)")
-    parser.add_argument(
-        "--kind",
-        choices=typing.get_args(ModelKind),
-        default=None,
-        help="model kind to train (default: TrainingRequest's default)",
-    )
-    parser.add_argument("--model-id", nargs="+", help="existing models, one per seed")
+    parser.add_argument("--planners", nargs="+", default=list(PLANNERS), choices=list(PLANNERS))
     parser.add_argument("--registry", type=Path, default=OUT / "registry")
-    parser.add_argument("--quick", action="store_true", help="seed 0, 4 queries, 2 s, 3k labels")
+    parser.add_argument("--quick", action="store_true", help="seed 0, 4 queries, 2 s, small models")
     parser.add_argument(
         "--threads",
         type=int,
         default=1,
-        help="torch threads: 1, what a planner sending ~20 configurations a call should use "
+        help="torch threads: 1, what a planner asking about one edge at a time should use "
         "(a second thread only adds wake-up costs at that size; benchmarks/latency.py)",
     )
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     if args.quick:
-        args.seeds, args.queries, args.budget, args.train, args.test = [0], 4, 2.0, 3_000, 1_000
-    if args.model_id and len(args.model_id) != len(args.seeds):
-        parser.error(f"give one --model-id per seed ({len(args.seeds)})")
+        args.seeds, args.queries, args.budget = [0], 4, 2.0
     return args
 
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
+    ou.setLogLevel(ou.LOG_NONE)  # statuses are recorded; OMPL's per-query chatter is noise
+    ou.RNG.setSeed(OMPL_SEED)  # before any planner exists: a repeatable run
     machine = (
         f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
         f"{torch.get_num_threads()} torch threads (CPU time counts all of them; OMP_WAIT_POLICY "
-        f"{os.environ.get('OMP_WAIT_POLICY')}), PyBullet on one thread, torch {torch.__version__}"
+        f"{os.environ.get('OMP_WAIT_POLICY')}), PyBullet and Coal on one thread, "
+        f"torch {torch.__version__}"
     )
     setting = (
         f"seeds {args.seeds}, {args.queries} queries per seed (start–goal ≥ {MIN_DISTANCE} rad), "
-        f"{args.budget} CPU s per query, RRT-Connect step {STEP} rad, edges checked every "
+        f"{args.budget} CPU s per query and planner, OMPL {', '.join(args.planners)} (range "
+        f"{STEP} rad; RRTConnect's path simplified within the budget), edges checked every "
         f"{EDGE_RESOLUTION} rad, paths re-checked every {RECHECK_RESOLUTION} rad"
+        + (" (--quick: small models)" if args.quick else "")
     )
     print(f"{setting}\n{machine}", flush=True)
-    records = [r for i, seed in enumerate(args.seeds) for r in run_seed(seed, args, i)]
-    text = table(records, args.seeds)
+    records = [r for seed in args.seeds for r in run_seed(seed, args)]
+    text = table(records, args.seeds, args.planners)
     print(f"\n{text}")
     OUT.mkdir(exist_ok=True)
     (OUT / "planning.md").write_text(f"{setting}; {machine}\n\n{text}\n")

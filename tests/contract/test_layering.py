@@ -23,7 +23,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[2]
 CORE = ROOT / "deepcollide_core"
 CORE_LAYERS: list[set[str]] = [
-    {"errors", "types", "planning", "segments"},
+    {"errors", "types", "segments"},
     {"urdf", "scene", "spec", "kinematics", "manifest", "progress", "decision", "geometry"},
     {
         "simulation",

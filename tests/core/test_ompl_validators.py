@@ -29,6 +29,7 @@ from deepcollide_core.simulation import CollisionWorld
 from tests.helpers import configurations, one_arm_scene
 
 EDGES = 40
+RECHECK = 0.01
 
 
 MODES: dict[str, dict[str, Any]] = {
@@ -129,10 +130,12 @@ def test_a_path_planned_on_the_model_is_free_in_pybullet(tiny_predictor: Predict
             start, goal = rng.uniform(world.lower, world.upper, (2, world.dof))
             if exact.is_free(start) and exact.is_free(goal) and exact.first_collision(start, goal):
                 break
-        checker = ModelEdges(tiny_predictor, verify=True)
+        # Checked at the re-check's resolution: the tiny model's free answers are all PyBullet's
+        # (verified), so the path is free at every point it was checked at, whatever OMPL drew.
+        checker = ModelEdges(tiny_predictor, RECHECK, verify=True)
         result = plan(space_information(checker), start, goal, budget=10.0)
         assert result.path is not None, result.status
-        labels = recheck(result.path, world, 0.01)
+        labels = recheck(result.path, world, RECHECK)
     assert len(labels.collision) > len(result.path)
     assert not labels.collision.any(), f"{labels.collision.sum()} dense points collide"
     assert checker.verified > 0
