@@ -12,8 +12,9 @@ from pathlib import Path
 
 import pytest
 
-if os.environ.get("CI") != "true":  # CI installs the extra: there a missing ompl fails
+if os.environ.get("CI") != "true":  # CI installs the extra (ompl, coal): there a missing one fails
     pytest.importorskip("ompl")
+    pytest.importorskip("coal")
 
 from tests.fault.processes import clean_environment, registry_copy, service
 from tests.helpers import TinyModel

@@ -11,7 +11,8 @@ import numpy as np
 import pybullet
 import pytest
 
-if os.environ.get("CI") != "true":  # CI installs the extra: there a missing coal fails
+if os.environ.get("CI") != "true":  # CI installs the extra (ompl, coal): there a missing one fails
+    pytest.importorskip("ompl")
     pytest.importorskip("coal")
 
 from deepcollide_core.errors import InvalidInput

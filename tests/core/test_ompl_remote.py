@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-if os.environ.get("CI") != "true":  # CI installs the extra: there a missing ompl fails
+if os.environ.get("CI") != "true":  # CI installs the extra (ompl, coal): there a missing one fails
     pytest.importorskip("ompl")
+    pytest.importorskip("coal")
 
 from deepcollide_core.planners import (
     ModelEdges,

@@ -9,8 +9,9 @@ from typing import Any
 import numpy as np
 import pytest
 
-if os.environ.get("CI") != "true":  # CI installs the extra: there a missing ompl fails
+if os.environ.get("CI") != "true":  # CI installs the extra (ompl, coal): there a missing one fails
     pytest.importorskip("ompl")
+    pytest.importorskip("coal")
 
 from deepcollide_core.errors import InvalidInput
 from deepcollide_core.planners import (
