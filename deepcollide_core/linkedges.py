@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -68,32 +68,81 @@ def _rake(steps: int, order: np.ndarray) -> None:
     order[count] = 0
 
 
+class _Cuts(NamedTuple):
+    """A call's clearance thresholds (metres) and the pass's constants."""
+
+    cut: float  # a point at or below it collides, outside the band
+    band_low: float  # the uncertain band [band_low, band_high] (verified mode; else empty)
+    band_high: float
+    stop: float  # a chunk may stop at a point settled at or below it: colliding, below the band
+    relevant: float  # above it a point is free and outside the band
+    max_distance: float
+    proven_offset: float
+
+
+class _Walk(NamedTuple):
+    """The walk's buffers, sized for the longest edge of a call."""
+
+    order: np.ndarray  # (N,) rake order of the current edge
+    visited: np.ndarray  # (N,) bool
+    picked: np.ndarray  # (N,) point indices of the current chunk
+    batch: np.ndarray  # (N, dof) their configurations
+    lowest: np.ndarray  # (N,) their clearances
+    uncertain: np.ndarray  # (U, 2) (edge, point index) in the band
+    counts: np.ndarray  # (2,) uncertain points recorded, points checked
+
+
 @_jit
-def _answer(
+def _visit(
     t: KernelTables,
     nets: KernelNets,
     w: Any,
-    segment: np.ndarray,
+    walk: _Walk,
+    cuts: _Cuts,
+    segments: np.ndarray,
+    e: int,
     n: int,
-    picked: np.ndarray,
     count: int,
-    batch: np.ndarray,
-    lowest: np.ndarray,
-    stop: float,
-    relevant: float,
-    max_distance: float,
-    proven_offset: float,
+    refining: bool,
+    hit: int,
 ) -> int:
-    """Clearances of points picked[:count] of an edge of n intervals into lowest[:count]
-    (`linkskernel._chunk`: the first settled at or below `stop`, or −1)."""
-    start, end = segment[0], segment[1]
+    """Answer points walk.picked[:count] of edge e (n intervals) and return its hit: the rake
+    keeps the lowest colliding index seen; refining (points in order, each chunk computed
+    whole) stops at the first. Band points are recorded as uncertain."""
+    start, end = segments[e, 0], segments[e, 1]
+    picked, lowest = walk.picked, walk.lowest
     for r in range(count):  # as segments.interpolate, then the float32 the model reads
         fraction = picked[r] / n
         for j in range(start.shape[0]):
-            batch[r, j] = np.float32(start[j] + fraction * (end[j] - start[j]))
-    return _chunk(
-        t, nets, w, batch[:count], lowest[:count], stop, relevant, max_distance, proven_offset
+            walk.batch[r, j] = np.float32(start[j] + fraction * (end[j] - start[j]))
+    stop = -np.inf if refining else cuts.stop
+    first = _chunk(
+        t,
+        nets,
+        w,
+        walk.batch[:count],
+        lowest[:count],
+        stop,
+        cuts.relevant,
+        cuts.max_distance,
+        cuts.proven_offset,
     )
+    if first >= 0:  # settled colliding; the points before it were left unfinished
+        walk.counts[1] += first + 1
+        walk.visited[picked[first]] = True
+        return picked[first]
+    walk.counts[1] += count
+    for r in range(count):
+        k, value = picked[r], lowest[r]
+        walk.visited[k] = True
+        if cuts.band_low <= value <= cuts.band_high:
+            walk.uncertain[walk.counts[0], 0], walk.uncertain[walk.counts[0], 1] = e, k
+            walk.counts[0] += 1
+        elif value <= cuts.cut and (hit < 0 or k < hit):
+            hit = k
+            if refining:
+                break
+    return hit
 
 
 @_jit
@@ -101,110 +150,48 @@ def _walk(
     model: Any,
     segments: np.ndarray,
     steps: np.ndarray,
-    cut: float,
-    band_low: float,
-    band_high: float,
+    cuts: _Cuts,
     earliest: bool,
-    max_distance: float,
-    proven_offset: float,
 ) -> tuple[np.ndarray, int, np.ndarray]:
-    """Every edge of a call: (hit per edge, points checked, uncertain (edge, index) pairs).
-
-    A point is uncertain when its clearance lies in [band_low, band_high] (verified mode;
-    an empty band otherwise), else colliding when its clearance is ≤ `cut`."""
+    """Every edge of a call: (hit per edge, points checked, uncertain (edge, index) pairs)."""
     t, nets = model[0]
     w = _workspace(t, nets)
-    # Stop a chunk early only where that decides a point: colliding, and below the band.
-    stop = min(cut, np.nextafter(band_low, -np.inf))
-    relevant = max(cut, band_high)  # above it a point is free and outside the band
     longest = int(steps.max()) + 1
-    order = np.empty(longest, dtype=np.int64)
-    visited = np.zeros(longest, dtype=np.bool_)
-    batch = np.empty((longest, segments.shape[2]))
-    lowest = np.empty(longest)
-    picked = np.empty(longest, dtype=np.int64)
+    walk = _Walk(
+        np.empty(longest, dtype=np.int64),
+        np.zeros(longest, dtype=np.bool_),
+        np.empty(longest, dtype=np.int64),
+        np.empty((longest, segments.shape[2])),
+        np.empty(longest),
+        np.empty((int(steps.sum() + steps.shape[0]), 2), dtype=np.int64),
+        np.zeros(2, dtype=np.int64),
+    )
     hits = np.full(segments.shape[0], -1, dtype=np.int64)
-    uncertain = np.empty((int(steps.sum() + steps.shape[0]), 2), dtype=np.int64)
-    unsure = 0
-    checked = 0
     for e in range(segments.shape[0]):
         n = steps[e]
-        _rake(n, order)
-        visited[: n + 1] = False
+        _rake(n, walk.order)
+        walk.visited[: n + 1] = False
         position, size = 0, 1
         while position <= n and hits[e] < 0:  # the rake, in chunks of 1, 1, 2, 4, …
             count = min(size, n + 1 - position)
-            picked[:count] = order[position : position + count]
+            walk.picked[:count] = walk.order[position : position + count]
             position += count
             size = size * 2 if position > 1 else 1
-            first = _answer(
-                t,
-                nets,
-                w,
-                segments[e],
-                n,
-                picked,
-                count,
-                batch,
-                lowest,
-                stop,
-                relevant,
-                max_distance,
-                proven_offset,
-            )
-            if first >= 0:  # settled colliding; the points before it were left unfinished
-                checked += first + 1
-                visited[picked[first]] = True
-                hits[e] = picked[first]
-                break
-            checked += count
-            for r in range(count):
-                k, value = picked[r], lowest[r]
-                visited[k] = True
-                if band_low <= value <= band_high:
-                    uncertain[unsure, 0], uncertain[unsure, 1] = e, k
-                    unsure += 1
-                elif value <= cut and (hits[e] < 0 or k < hits[e]):
-                    hits[e] = k
+            hits[e] = _visit(t, nets, w, walk, cuts, segments, e, n, count, False, hits[e])
         if not earliest or hits[e] <= 0:
             continue
         position, limit = 0, hits[e]
-        while position < limit:  # the points before the hit in order, each chunk computed whole
+        while position < limit and hits[e] == limit:  # the points before the hit, in order
             count = 0
             while count < REFINE_ROWS and position < limit:
-                if not visited[position]:
-                    picked[count] = position
+                if not walk.visited[position]:
+                    walk.picked[count] = position
                     count += 1
                 position += 1
-            if count == 0:
-                break
-            _answer(
-                t,
-                nets,
-                w,
-                segments[e],
-                n,
-                picked,
-                count,
-                batch,
-                lowest,
-                -np.inf,
-                relevant,
-                max_distance,
-                proven_offset,
-            )
-            checked += count
-            for r in range(count):
-                k, value = picked[r], lowest[r]
-                if band_low <= value <= band_high:
-                    uncertain[unsure, 0], uncertain[unsure, 1] = e, k
-                    unsure += 1
-                elif value <= cut:
-                    hits[e] = k
-                    break
-            if hits[e] < limit:
-                break
-    return hits, checked, uncertain[:unsure].copy()
+            if count:
+                hits[e] = _visit(t, nets, w, walk, cuts, segments, e, n, count, True, hits[e])
+    unsure = walk.counts[0]
+    return hits, walk.counts[1], walk.uncertain[:unsure].copy()
 
 
 def walk_edges(
@@ -222,15 +209,20 @@ def walk_edges(
     clearance is ≤ `cut` metres, except inside `band` (clearances, verified mode), whose points
     are returned for an exact check instead."""
     low, high = band if band is not None else (math.inf, -math.inf)
+    cuts = _Cuts(
+        cut=float(cut),
+        band_low=float(low),
+        band_high=float(high),
+        stop=min(float(cut), math.nextafter(float(low), -math.inf)),
+        relevant=max(float(cut), float(high)),
+        max_distance=float(max_distance),
+        proven_offset=float(proven_offset),
+    )
     hits, checked, uncertain = _walk(
         model,
         np.ascontiguousarray(segments, dtype=np.float64),
         np.ascontiguousarray(steps, dtype=np.int64),
-        float(cut),
-        float(low),
-        float(high),
+        cuts,
         bool(earliest),
-        float(max_distance),
-        float(proven_offset),
     )
     return EdgeWalk(hits, int(checked), uncertain)
