@@ -172,12 +172,6 @@ class Predictor:
             (array >= self.lower - LIMIT_TOLERANCE) & (array <= self.upper + LIMIT_TOLERANCE)
         ).all():
             return array.astype(np.float32)
-        # One pass for the usual case: NaN and ±inf fail a comparison too, so only a bad
-        # request pays for telling them apart.
-        if (
-            (array >= self.lower - LIMIT_TOLERANCE) & (array <= self.upper + LIMIT_TOLERANCE)
-        ).all():
-            return array.astype(np.float32)
         bad = ~np.isfinite(array)
         if bad.any():
             row, joint = np.argwhere(bad)[0]
