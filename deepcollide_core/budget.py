@@ -29,7 +29,7 @@ from deepcollide_core.clearance import world_factory
 from deepcollide_core.dataset import Dataset
 from deepcollide_core.decision import DEFAULT_THRESHOLD, collides
 from deepcollide_core.errors import InvalidInput
-from deepcollide_core.evaluation import predict_proba
+from deepcollide_core.evaluation import model_probabilities
 from deepcollide_core.kinematics import SceneKinematics
 from deepcollide_core.labeling import Labeler, Rows, label_options
 from deepcollide_core.models import CollisionModel, FitResult
@@ -58,7 +58,7 @@ StopReason = Literal["target_accuracy", "max_train", "plateau", "seconds"]
 
 
 def _accuracy(model: CollisionModel, data: Dataset) -> float:
-    predicted = collides(predict_proba(model, data.q, device="cpu"))
+    predicted = collides(model_probabilities(model, data.q, device="cpu"))
     return float(np.mean(predicted == data.y.astype(bool)))
 
 
@@ -81,9 +81,9 @@ def active_configurations(
     """
     n_uncertain = (n + 1) // 2
     candidates = uniform(rng, lower, upper, CANDIDATES_PER_ROW * n_uncertain)
-    margin = np.abs(predict_proba(model, candidates, device="cpu") - DEFAULT_THRESHOLD)
+    margin = np.abs(model_probabilities(model, candidates, device="cpu") - DEFAULT_THRESHOLD)
     uncertain = candidates[np.argsort(margin, kind="stable")[:n_uncertain]]
-    predicted = collides(predict_proba(model, train.q, device="cpu"))
+    predicted = collides(model_probabilities(model, train.q, device="cpu"))
     wrong = train.q[predicted != train.y.astype(bool)]
     anchors = wrong if len(wrong) else uncertain
     picked = anchors[rng.integers(0, len(anchors), size=n - n_uncertain)]

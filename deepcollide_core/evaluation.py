@@ -32,13 +32,13 @@ __all__ = [
     "Confusion",
     "InferenceTiming",
     "confusion",
-    "predict_proba",
+    "model_probabilities",
     "predict_rows",
     "time_inference",
     "tnr_at_tpr",
 ]
 
-PREDICT_BATCH = 65_536  # configurations per forward pass in `predict_proba`
+PREDICT_BATCH = 65_536  # configurations per forward pass in `model_probabilities`
 
 
 @dataclass(frozen=True)
@@ -191,7 +191,7 @@ def time_inference(
     )
 
 
-def predict_proba(
+def model_probabilities(
     model: nn.Module, q: np.ndarray, device: str = "cpu", batch_size: int | None = PREDICT_BATCH
 ) -> np.ndarray:
     """P(collision) = sigmoid(logit) as float32 (n,), for q (n, dof) radians.
@@ -210,8 +210,8 @@ def predict_rows(
     device: str = "cpu",
     batch_size: int | None = PREDICT_BATCH,
 ) -> np.ndarray:
-    """`output` (a function of `model`) of q (n, dof) as float32 (n, ...), as `predict_proba`
-    runs the model: eval mode, on `device`, `batch_size` rows per pass."""
+    """`output` (a function of `model`) of q (n, dof) as float32 (n, ...), as
+    `model_probabilities` runs the model: eval mode, on `device`, `batch_size` rows per pass."""
     target = torch.device(device)
     step = max(len(q), 1) if batch_size is None else batch_size
     out = []

@@ -216,7 +216,7 @@ class FastLinks(nn.Module):
         points = 3 * self.keypoints.shape[1]
         nets = head.nets
         self.box = _FastNet(nets["box"], points, count, False, dtype)  # type: ignore[arg-type]
-        self.ball = _FastNet(nets["sphere"], 3, count, False, dtype)  # type: ignore[arg-type]
+        self.sphere = _FastNet(nets["sphere"], 3, count, False, dtype)  # type: ignore[arg-type]
         self.link = _FastNet(nets["link"], 2 * points, count, True, dtype)  # type: ignore[arg-type]
         self.tables = kernel_tables(self) if linkskernel.available() else None
         self.compiled = (
@@ -240,7 +240,7 @@ class FastLinks(nn.Module):
         found = self.layout.candidates(rot, pos)
         links = rot.shape[1]
         rot, pos = rot.reshape(-1, 3, 3), pos.reshape(-1, 3)  # flat: configuration·G + link
-        kinds = [kind(found, rot, pos, links) for kind in (self._boxes, self._balls, self._links)]
+        kinds = [kind(found, rot, pos, links) for kind in (self._boxes, self._spheres, self._links)]
         proven = None
         if self.bounds is not None:
             rows = torch.cat([kind.row for kind in kinds])
@@ -278,25 +278,25 @@ class FastLinks(nn.Module):
 
         return _Settled(row, bounds, network, self._env_margins(g))
 
-    def _balls(
+    def _spheres(
         self, found: Candidates, rot: torch.Tensor, pos: torch.Tensor, links: int
     ) -> _Settled:
         """The link–sphere candidates."""
         layout = self.layout
-        row, g, o = found.ball_row, found.ball_link, found.ball_obstacle
+        row, g, o = found.sphere_row, found.sphere_link, found.sphere_obstacle
         flat = row * links + g
         r, p = rot.index_select(0, flat), pos.index_select(0, flat)
         centre = layout.obstacle_position.index_select(0, o)
         radius = layout.obstacle_radius.index_select(0, o)
         bounds = (
-            None if self.bounds is None else self.bounds.ball(r, p, self.types[g], centre, radius)
+            None if self.bounds is None else self.bounds.sphere(r, p, self.types[g], centre, radius)
         )
 
         def network(at: torch.Tensor | None) -> torch.Tensor:
             rr, pp, gg, cc, size = _picked(at, r, p, g, centre, radius)
             geometry = torch.matmul((cc - pp)[:, None], rr).squeeze(1)  # centre, link frame
-            bias = self.ball.type_rows.index_select(0, self.types.index_select(0, gg))
-            return self._answer("sphere", self.ball, geometry, size[:, None], bias)
+            bias = self.sphere.type_rows.index_select(0, self.types.index_select(0, gg))
+            return self._answer("sphere", self.sphere, geometry, size[:, None], bias)
 
         return _Settled(row, bounds, network, self._env_margins(g))
 
@@ -401,18 +401,18 @@ def kernel_nets(fast: FastLinks) -> linkskernel.KernelNets:
     """The three pair networks' float32 weights for the compiled edge walk."""
     return linkskernel.KernelNets(
         box=fast.box.kernel_net(fast.trained["box"]),
-        sphere=fast.ball.kernel_net(fast.trained["sphere"]),
+        sphere=fast.sphere.kernel_net(fast.trained["sphere"]),
         link=fast.link.kernel_net(fast.trained["link"]),
     )
 
 
-def _flat_pairs(box: np.ndarray, ball: np.ndarray, link: np.ndarray, links: int) -> np.ndarray:
+def _flat_pairs(box: np.ndarray, sphere: np.ndarray, link: np.ndarray, links: int) -> np.ndarray:
     """(P, 4): kind, index in its kind, global link, other end (a link, or links + obstacle)."""
     rows = [
         np.column_stack([np.full(len(pairs), kind), np.arange(len(pairs)), pairs[:, 0], other])
         for kind, pairs, other in (
             (0, box, box[:, 1] + links),
-            (1, ball, ball[:, 1] + links),
+            (1, sphere, sphere[:, 1] + links),
             (2, link, link[:, 1]),
         )
     ]
@@ -458,18 +458,21 @@ def kernel_tables(fast: FastLinks) -> linkskernel.KernelTables:
         link_type=i64(layout.link_type),
         box_pairs=i64(layout.box_pairs),
         box_reach2=f64(layout.box_reach) ** 2,
-        ball_pairs=i64(layout.ball_pairs),
-        ball_reach2=f64(layout.ball_reach) ** 2,
+        sphere_pairs=i64(layout.sphere_pairs),
+        sphere_reach2=f64(layout.sphere_reach) ** 2,
         link_pairs=i64(layout.link_pairs),
         link_reach2=f64(layout.link_reach) ** 2,
         flat_pairs=_flat_pairs(
-            i64(layout.box_pairs), i64(layout.ball_pairs), i64(layout.link_pairs), layout.num_links
+            i64(layout.box_pairs),
+            i64(layout.sphere_pairs),
+            i64(layout.link_pairs),
+            layout.num_links,
         ),
         flat_reach2=np.concatenate(
-            [f64(r) ** 2 for r in (layout.box_reach, layout.ball_reach, layout.link_reach)]
+            [f64(r) ** 2 for r in (layout.box_reach, layout.sphere_reach, layout.link_reach)]
         ),
         box_margin=f64(fast.env_margin[layout.box_pairs[:, 0]]),
-        ball_margin=f64(fast.env_margin[layout.ball_pairs[:, 0]]),
+        sphere_margin=f64(fast.env_margin[layout.sphere_pairs[:, 0]]),
         link_margin=f64(fast.pair_margin[layout.link_pairs[:, 0], layout.link_pairs[:, 1]]),
         obstacle_position=f64(layout.obstacle_position),
         obstacle_rotation=f64(layout.obstacle_rotation),
@@ -484,5 +487,5 @@ def kernel_tables(fast: FastLinks) -> linkskernel.KernelTables:
         has_bounds=bounds is not None,
         keypoints=f64(layout.type_keypoints),
         frequencies=f64(fast.box.frequencies),
-        sphere_frequencies=f64(fast.ball.frequencies),
+        sphere_frequencies=f64(fast.sphere.frequencies),
     )

@@ -143,18 +143,18 @@ class Candidates:
     box_row: torch.Tensor
     box_link: torch.Tensor
     box_obstacle: torch.Tensor
-    ball_row: torch.Tensor
-    ball_link: torch.Tensor
-    ball_obstacle: torch.Tensor
+    sphere_row: torch.Tensor
+    sphere_link: torch.Tensor
+    sphere_obstacle: torch.Tensor
     link_row: torch.Tensor
     link_a: torch.Tensor
     link_b: torch.Tensor
 
     def pairs(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(row, a, b) of every pair, obstacles coded as `b` < 0 (`obstacle_code`)."""
-        row = torch.cat([self.box_row, self.ball_row, self.link_row])
-        a = torch.cat([self.box_link, self.ball_link, self.link_a])
-        b = torch.cat([-1 - self.box_obstacle, -1 - self.ball_obstacle, self.link_b])
+        row = torch.cat([self.box_row, self.sphere_row, self.link_row])
+        a = torch.cat([self.box_link, self.sphere_link, self.link_a])
+        b = torch.cat([-1 - self.box_obstacle, -1 - self.sphere_obstacle, self.link_b])
         return row, a, b
 
 
@@ -182,8 +182,8 @@ class PairLayout(nn.Module):
     obstacle_is_cube: torch.Tensor
     box_pairs: torch.Tensor
     box_reach: torch.Tensor
-    ball_pairs: torch.Tensor
-    ball_reach: torch.Tensor
+    sphere_pairs: torch.Tensor
+    sphere_reach: torch.Tensor
     link_pairs: torch.Tensor
     link_reach: torch.Tensor
     base_rotation: torch.Tensor
@@ -250,7 +250,7 @@ class PairLayout(nn.Module):
         collides = [types[t].collides for t in link_type]
         anchors, reaches = _static_reach(kinematics, link_type, link_robot, self.offsets, types)
         obstacle_at = np.array(positions, dtype=np.float64).reshape(-1, 3)
-        for kind, wanted in (("box", True), ("ball", False)):
+        for kind, wanted in (("box", True), ("sphere", False)):
             pairs, reach = [], []
             for g in range(self.num_links):
                 for o in range(self.num_obstacles):
@@ -302,7 +302,10 @@ class PairLayout(nn.Module):
         dtype = pos.dtype
         centres = torch.matmul(rot, self.link_centre.to(dtype)[..., None]).squeeze(-1) + pos
         found = []
-        for pairs, reach in ((self.box_pairs, self.box_reach), (self.ball_pairs, self.ball_reach)):
+        for pairs, reach in (
+            (self.box_pairs, self.box_reach),
+            (self.sphere_pairs, self.sphere_reach),
+        ):
             points = self.obstacle_position.to(dtype).index_select(0, pairs[:, 1])
             gap = centres.index_select(1, pairs[:, 0]) - points  # (n, P, 3)
             row, p = ((gap * gap).sum(dim=2) < reach.to(dtype) ** 2).nonzero(as_tuple=True)

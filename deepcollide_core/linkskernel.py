@@ -31,6 +31,7 @@ except ImportError:  # pragma: no cover - numba is a declared dependency
 
 __all__ = [
     "CHUNK_ROWS",
+    "NET_ROWS",
     "PARALLEL_MIN_ROWS",
     "KernelNet",
     "KernelNets",
@@ -62,15 +63,15 @@ class KernelTables(NamedTuple):
     link_type: np.ndarray  # (G,) int64
     box_pairs: np.ndarray  # (Pb, 2) int64: (global link, obstacle)
     box_reach2: np.ndarray  # (Pb,)
-    ball_pairs: np.ndarray
-    ball_reach2: np.ndarray
+    sphere_pairs: np.ndarray
+    sphere_reach2: np.ndarray
     link_pairs: np.ndarray  # (Pl, 2) int64: (global link, global link)
     link_reach2: np.ndarray
     flat_pairs: np.ndarray  # (P, 4) int64, every pair above: kind (0 box, 1 sphere, 2 link),
     # index in its kind, global link, and the other end in [links (G); obstacles (O)]
     flat_reach2: np.ndarray  # (P,)
     box_margin: np.ndarray  # (Pb,) the pair's term margin (metres), subtracted from its answer
-    ball_margin: np.ndarray
+    sphere_margin: np.ndarray
     link_margin: np.ndarray
     obstacle_position: np.ndarray  # (O, 3)
     obstacle_rotation: np.ndarray  # (O, 3, 3) obstacle → world
@@ -514,8 +515,8 @@ def _queue(
             row,
         )
     elif kind == 1:
-        g, o = t.ball_pairs[p, 0], t.ball_pairs[p, 1]
-        type_a, margin = types[g], t.ball_margin[p]
+        g, o = t.sphere_pairs[p, 0], t.sphere_pairs[p, 1]
+        type_a, margin = types[g], t.sphere_margin[p]
         width = _input_width(t.keypoints.shape[1], t.sphere_frequencies.shape[0], 1)
         _sphere_input(
             frames[g], t.obstacle_position[o], t.obstacle_radius[o], t.sphere_frequencies, row
@@ -590,7 +591,7 @@ def _settle(
         if gap2 >= t.flat_reach2[r]:
             continue
         kind, p = t.flat_pairs[r, 0], t.flat_pairs[r, 1]
-        margin = t.box_margin if kind == 0 else t.ball_margin if kind == 1 else t.link_margin
+        margin = t.box_margin if kind == 0 else t.sphere_margin if kind == 1 else t.link_margin
         g, other = first, second if kind == 2 else second - links
         ub = np.inf
         if t.has_bounds:
@@ -626,7 +627,7 @@ def _settle(
     for r in range(count):
         kind, p = w.pair_kind[r], w.pair_index[r]
         if proven:  # a configuration proved colliding asks no network: its pairs answer ub
-            margin = t.box_margin if kind == 0 else t.ball_margin if kind == 1 else t.link_margin
+            margin = t.box_margin if kind == 0 else t.sphere_margin if kind == 1 else t.link_margin
             lowest[owner] = min(lowest[owner], w.pair_ub[r] - margin[p])
         else:
             _queue(t, nets, w, kind, p, owner, lowest)

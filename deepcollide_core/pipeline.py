@@ -34,7 +34,7 @@ from deepcollide_core.calibration import (
 from deepcollide_core.clearance import world_factory
 from deepcollide_core.dataset import Dataset
 from deepcollide_core.decision import collides
-from deepcollide_core.evaluation import confusion, predict_proba, time_inference
+from deepcollide_core.evaluation import confusion, model_probabilities, time_inference
 from deepcollide_core.fastpath import choose_dtype, serving_module
 from deepcollide_core.kinematics import SceneKinematics
 from deepcollide_core.labeling import Labeler, Rows, TermTopUp, label_options, term_top_up
@@ -155,7 +155,7 @@ def _scored(module: torch.nn.Module, data: Dataset | None) -> Scored | None:
     """(probabilities, labels, per-term labels) of a split, or None for an empty one."""
     if data is None or not len(data):
         return None
-    return predict_proba(module, data.q, device="cpu"), data.y, data.terms
+    return model_probabilities(module, data.q, device="cpu"), data.y, data.terms
 
 
 def _certification(parts: CalibrationParts | None, terms: int) -> dict[str, Any]:
@@ -211,7 +211,7 @@ def evaluate(
     at_safety = plain
     if with_term_margins(model) is not model:
         at_safety = serving_module(model, CERTIFIED_DTYPE, margins=True)
-    val_probabilities = predict_proba(plain, validation.q, device="cpu")
+    val_probabilities = model_probabilities(plain, validation.q, device="cpu")
     val_matrix = confusion(validation.y, collides(val_probabilities))
     names = validation.term_names
     evaluation: dict[str, Any] = {
@@ -231,7 +231,11 @@ def evaluate(
     top_up = calibration.certify_top_up if calibration else None
     extra = None
     if top_up is not None:
-        extra = predict_proba(at_safety, top_up.rows.q, device="cpu"), top_up.joins, top_up.overall
+        extra = (
+            model_probabilities(at_safety, top_up.rows.q, device="cpu"),
+            top_up.joins,
+            top_up.overall,
+        )
     if calibration is not None and (top_up or calibration.fit_top_up):
         top_ups = (top_up, calibration.fit_top_up)
         evaluation["term_top_up_rows"] = sum(t.labelled for t in top_ups if t is not None)
@@ -242,17 +246,17 @@ def evaluate(
     differs = at_safety is not plain
     band, band_test = None, None
     if calibration is not None and (differs or calibration.certify is not calibration.split):
-        band = predict_proba(plain, calibration.split.q, device="cpu"), calibration.split.y
+        band = model_probabilities(plain, calibration.split.q, device="cpu"), calibration.split.y
     scored_test = _scored(plain, test)
     test_at_safety = _scored(at_safety, test) if differs else scored_test
     if differs and scored_test is not None:
         band_test = scored_test[0]
-    val_at_safety = predict_proba(at_safety, validation.q) if differs else val_probabilities
+    val_at_safety = model_probabilities(at_safety, validation.q) if differs else val_probabilities
     planner = None
     if calibration is not None and calibration.planner is not None:
         points = calibration.planner
         planner = (
-            predict_proba(at_safety, points.q, device="cpu"),
+            model_probabilities(at_safety, points.q, device="cpu"),
             points.y,
             points.terms,
             proven_colliding_rows(model, points.q),

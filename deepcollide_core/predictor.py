@@ -27,7 +27,7 @@ from deepcollide_core.decision import (
     uncertified_terms,
 )
 from deepcollide_core.errors import IncompatibleModel, InvalidInput
-from deepcollide_core.evaluation import predict_proba
+from deepcollide_core.evaluation import model_probabilities
 from deepcollide_core.fastlinks import FastLinks
 from deepcollide_core.fastpath import BF16_ACCURACY_TOLERANCE, serving_module, warm_up
 from deepcollide_core.labeling import label_options
@@ -196,7 +196,7 @@ class Predictor:
         module = self.safety_module if safety else self.module
         if self.device == "cpu" and isinstance(module, FastLinks) and module.compiled is not None:
             return module.probability(rows)  # the compiled pass, numpy in and out
-        return predict_proba(module, rows, device=self.device, batch_size=None)
+        return model_probabilities(module, rows, device=self.device, batch_size=None)
 
     def decide(
         self, q: np.ndarray, probability: np.ndarray, threshold: float, verify: bool = False

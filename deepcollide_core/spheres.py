@@ -196,7 +196,7 @@ class SphereResult:
     `clearance` is the signed sphere-surface distance after the margin, minimised over every
     counted pair (negative = overlap; then it is the deepest one, exactly). Pairs decided by
     their links' bounding spheres count with that distance and statically pruned pairs with
-    their reach balls' distance, both lower bounds: a positive clearance is a lower bound on
+    their reach spheres' distance, both lower bounds: a positive clearance is a lower bound on
     the covering's clearance. +inf when no pair can ever meet.
     """
 
@@ -281,8 +281,8 @@ class SphereChecker(nn.Module):
     box_rotations: torch.Tensor  # (B, 3, 3) box → world
     box_positions: torch.Tensor  # (B, 3)
     box_half_extents: torch.Tensor  # (B, 3)
-    ball_positions: torch.Tensor  # (S, 3)
-    ball_radii: torch.Tensor  # (S,)
+    obstacle_sphere_positions: torch.Tensor  # (S, 3)
+    obstacle_sphere_radii: torch.Tensor  # (S,)
 
     def __init__(self, scene: Scene, models: Mapping[str, SphereModel]) -> None:
         super().__init__()
@@ -317,14 +317,15 @@ class SphereChecker(nn.Module):
             self.register_buffer(f"{kind}_spread", torch.as_tensor(spread, dtype=f32))
             self._smallest[kind] = float(radii.min())
         boxes = [o for o in scene.obstacles if isinstance(o, BoxObstacle)]
-        balls = [o for o in scene.obstacles if isinstance(o, SphereObstacle)]
+        sphere_obstacles = [o for o in scene.obstacles if isinstance(o, SphereObstacle)]
         box_rot = np.array([rotation_from_quaternion(b.orientation) for b in boxes]).reshape(
             -1, 3, 3
         )
         box_pos = np.array([b.position for b in boxes], dtype=np.float64).reshape(-1, 3)
         box_half = np.array([b.half_extents for b in boxes], dtype=np.float64).reshape(-1, 3)
-        ball_pos = np.array([b.position for b in balls], dtype=np.float64).reshape(-1, 3)
-        ball_radii = np.array([b.radius for b in balls], dtype=np.float64)
+        sphere_pos = np.array([s.position for s in sphere_obstacles], dtype=np.float64)
+        sphere_pos = sphere_pos.reshape(-1, 3)
+        sphere_radii = np.array([s.radius for s in sphere_obstacles], dtype=np.float64)
         axes = np.transpose(box_rot, (1, 0, 2)).reshape(3, -1)
         self.register_buffer("box_axes", torch.as_tensor(axes, dtype=f32))
         offsets = np.einsum("bj,bji->bi", box_pos, box_rot)
@@ -332,12 +333,12 @@ class SphereChecker(nn.Module):
         self.register_buffer("box_rotations", torch.as_tensor(box_rot, dtype=f32))
         self.register_buffer("box_positions", torch.as_tensor(box_pos, dtype=f32))
         self.register_buffer("box_half_extents", torch.as_tensor(box_half, dtype=f32))
-        self.register_buffer("ball_positions", torch.as_tensor(ball_pos, dtype=f32))
-        self.register_buffer("ball_radii", torch.as_tensor(ball_radii, dtype=f32))
+        self.register_buffer("obstacle_sphere_positions", torch.as_tensor(sphere_pos, dtype=f32))
+        self.register_buffer("obstacle_sphere_radii", torch.as_tensor(sphere_radii, dtype=f32))
         anchors = np.array([link.anchor for link in links])
         reaches = np.array([link.reach for link in links])
         self._pairs = self._static_pairs(
-            anchors, reaches, box_rot, box_pos, box_half, ball_pos, ball_radii
+            anchors, reaches, box_rot, box_pos, box_half, sphere_pos, sphere_radii
         )
 
     @classmethod
@@ -364,17 +365,17 @@ class SphereChecker(nn.Module):
         box_rot: np.ndarray,
         box_pos: np.ndarray,
         box_half: np.ndarray,
-        ball_pos: np.ndarray,
-        ball_radii: np.ndarray,
+        sphere_pos: np.ndarray,
+        sphere_radii: np.ndarray,
     ) -> dict[str, _Pairs]:
-        """All (link, box), (link, ball) and (link, link of another arm) pairs with their
-        static slack: the distance between their reach balls."""
+        """All (link, box), (link, sphere obstacle) and (link, link of another arm) pairs with
+        their static slack: the distance between their reach spheres."""
         links = np.arange(len(reaches))
         local = np.einsum("gbj,bji->gbi", anchors[:, None] - box_pos[None], box_rot)
         box_gap = point_box_distance(torch.as_tensor(local), torch.as_tensor(box_half)).numpy()
         box_gap = box_gap - reaches[:, None]
-        ball_gap = np.linalg.norm(anchors[:, None] - ball_pos[None], axis=2)
-        ball_gap = ball_gap - ball_radii[None] - reaches[:, None]
+        sphere_gap = np.linalg.norm(anchors[:, None] - sphere_pos[None], axis=2)
+        sphere_gap = sphere_gap - sphere_radii[None] - reaches[:, None]
         first, second = np.triu_indices(len(reaches), k=1)
         apart = self.robot_of_link[first] != self.robot_of_link[second]
         first, second = first[apart], second[apart]
@@ -386,19 +387,21 @@ class SphereChecker(nn.Module):
         box_links, boxes = (
             g.ravel() for g in np.meshgrid(links, np.arange(len(box_pos)), indexing="ij")
         )
-        ball_links, balls = (
-            g.ravel() for g in np.meshgrid(links, np.arange(len(ball_pos)), indexing="ij")
+        sphere_links, sphere_index = (
+            g.ravel() for g in np.meshgrid(links, np.arange(len(sphere_pos)), indexing="ij")
         )
         terms = len(self.term_names)
-        box_terms, ball_terms = self.robot_of_link[box_links], self.robot_of_link[ball_links]
+        box_terms, sphere_terms = self.robot_of_link[box_links], self.robot_of_link[sphere_links]
         return {
             "boxes": _Pairs(box_links, boxes, len(box_pos), box_terms, box_gap.ravel(), terms),
-            "balls": _Pairs(ball_links, balls, len(ball_pos), ball_terms, ball_gap.ravel(), terms),
+            "spheres": _Pairs(
+                sphere_links, sphere_index, len(sphere_pos), sphere_terms, sphere_gap.ravel(), terms
+            ),
             "arms": _Pairs(first, second, len(reaches), arm_term, arm_gap, terms),
         }
 
     def pair_counts(self, margin: float = 0.0, inner: bool = False) -> dict[str, tuple[int, int]]:
-        """(pairs a call tests, pairs there are) per kind ("boxes", "balls", "arms"): what the
+        """(pairs a call tests, pairs there are) per kind ("boxes", "spheres", "arms"): what the
         static reach pruning leaves at this margin."""
         return {
             kind: (pairs.live(self._growth(kind, margin, inner)), len(pairs.slack))
@@ -406,7 +409,7 @@ class SphereChecker(nn.Module):
         }
 
     def _growth(self, kind: str, margin: float, inner: bool) -> float:
-        """How much closer than their reach balls a pair of this kind can come at `margin`:
+        """How much closer than their reach spheres a pair of this kind can come at `margin`:
         the margin, twice for two arms. A sphere shrunk below radius 0 stays a point, so a
         reach shrinks by at most the smallest radius."""
         grown = max(margin, -self._smallest["inner" if inner else "outer"])
@@ -456,12 +459,12 @@ class SphereChecker(nn.Module):
                 local = local.index_select(1, pairs.flat[:live]) - self.box_offsets[second]
                 distance = point_box_distance(local, self.box_half_extents[second])
                 distance = distance - bound_radii[first]
-            elif kind == "balls":
+            elif kind == "spheres":
                 distance = sphere_sphere_distance(
                     bounds[:, first],
                     bound_radii[first],
-                    self.ball_positions[second],
-                    self.ball_radii[second],
+                    self.obstacle_sphere_positions[second],
+                    self.obstacle_sphere_radii[second],
                 )
             else:
                 distance = sphere_sphere_distance(
@@ -502,7 +505,10 @@ class SphereChecker(nn.Module):
             distance[config, pair] = gaps.amin(dim=1)
         else:
             gaps = sphere_sphere_distance(
-                centres, radii, self.ball_positions[other, None], self.ball_radii[other, None]
+                centres,
+                radii,
+                self.obstacle_sphere_positions[other, None],
+                self.obstacle_sphere_radii[other, None],
             )
             distance[config, pair] = gaps.amin(dim=1)
 

@@ -1,6 +1,6 @@
 """Static reach: a fixed point and a radius that contain a link in every configuration.
 
-A scene's checker drops the (link, obstacle) and (link, link) pairs whose reach balls never
+A scene's checker drops the (link, obstacle) and (link, link) pairs whose reach spheres never
 meet. The bound comes from the chain alone: below the deepest frame whose origin no joint can
 move, each joint adds at most its origin offset (plus its travel, if prismatic) to the
 distance, whatever the angles.
@@ -23,9 +23,9 @@ _AXIS_TOLERANCE = 1e-9
 def static_reach(
     joints: list[JointSpec], link: int, centre: np.ndarray, radius: float
 ) -> tuple[int, np.ndarray, float]:
-    """For the ball (centre (3,) in `link`'s frame, radius) that bounds link `link` (-1: the
+    """For the sphere (centre (3,) in `link`'s frame, radius) that bounds link `link` (-1: the
     base): (frame, point (3,) in that frame, reach). The point never moves (-1 = base frame)
-    and the ball stays within `reach` of it."""
+    and the sphere stays within `reach` of it."""
     chain = []
     k = link
     while k >= 0:

@@ -46,6 +46,11 @@ __all__ = [
 MODEL_FORMAT = 1
 """Bump when the config layout or tensor naming changes."""
 _KINEMATICS_PREFIX = "features.kinematics."
+_RENAMED_TENSORS = {
+    "head.checker.ball_positions": "head.checker.obstacle_sphere_positions",
+    "head.checker.ball_radii": "head.checker.obstacle_sphere_radii",
+}
+"""Older tensor name → today's, so that files stored before a rename still load."""
 
 
 class Head(Protocol):
@@ -159,6 +164,7 @@ def _build(config: dict[str, Any]) -> CollisionModel:
 def import_model(tensors: dict[str, torch.Tensor], config: dict[str, Any]) -> CollisionModel:
     """Rebuild an exported model (eval mode, CPU); IncompatibleModel if anything does not fit."""
     model = _build(config)
+    tensors = {_RENAMED_TENSORS.get(name, name): value for name, value in tensors.items()}
     expected = _weights(model)
     missing = sorted(expected.keys() - tensors.keys())
     extra = sorted(tensors.keys() - expected.keys())

@@ -354,7 +354,9 @@ class LinksHead(nn.Module):
                     )
                 else:
                     radius = layout.obstacle_radius[o].to(rot.dtype)
-                    low, high = self.bounds.ball(rot[r, ga], pos[r, ga], types[ga], centre, radius)
+                    low, high = self.bounds.sphere(
+                        rot[r, ga], pos[r, ga], types[ga], centre, radius
+                    )
             lb[where], ub[where] = low, high
         return lb, ub
 

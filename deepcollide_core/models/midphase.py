@@ -91,7 +91,7 @@ class SphereBounds(nn.Module):
             bounds.append(gap.amin(dim=1))
         return bounds[0], bounds[1]
 
-    def ball(
+    def sphere(
         self,
         rot: torch.Tensor,
         pos: torch.Tensor,

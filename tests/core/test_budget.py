@@ -8,7 +8,7 @@ import pytest
 from pydantic import ValidationError
 
 from deepcollide_core.budget import BudgetResult, active_configurations, train_with_budget
-from deepcollide_core.evaluation import predict_proba
+from deepcollide_core.evaluation import model_probabilities
 from deepcollide_core.kinematics import SceneKinematics
 from deepcollide_core.labeling import label_options
 from deepcollide_core.pipeline import label_request, run_training
@@ -136,8 +136,10 @@ def test_active_configurations_are_nearer_the_boundary() -> None:
     chosen = active_configurations(model, train, 200, lower, upper, rng, perturbation=0.1)
     assert chosen.shape == (200, 7)
     assert ((chosen >= lower) & (chosen <= upper)).all()
-    margin_chosen = np.abs(predict_proba(model, chosen) - 0.5).mean()
-    margin_uniform = np.abs(predict_proba(model, uniform(rng, lower, upper, 2000)) - 0.5).mean()
+    margin_chosen = np.abs(model_probabilities(model, chosen) - 0.5).mean()
+    margin_uniform = np.abs(
+        model_probabilities(model, uniform(rng, lower, upper, 2000)) - 0.5
+    ).mean()
     assert margin_chosen < margin_uniform
 
 

@@ -12,7 +12,7 @@ from deepcollide_core.errors import InvalidInput
 from deepcollide_core.evaluation import (
     Confusion,
     confusion,
-    predict_proba,
+    model_probabilities,
     time_inference,
     tnr_at_tpr,
 )
@@ -68,13 +68,13 @@ def q(model: CollisionModel) -> np.ndarray:
     return np.random.default_rng(0).uniform(lower, upper, size=(50, 7))
 
 
-def test_predict_proba_is_sigmoid_of_logits(model: CollisionModel, q: np.ndarray) -> None:
-    prob = predict_proba(model, q, batch_size=7)
+def test_model_probabilities_is_sigmoid_of_logits(model: CollisionModel, q: np.ndarray) -> None:
+    prob = model_probabilities(model, q, batch_size=7)
     assert prob.shape == (50,) and prob.dtype == np.float32
     with torch.no_grad():
         expected = torch.sigmoid(model(torch.from_numpy(q).float())).numpy()
     np.testing.assert_allclose(prob, expected, rtol=1e-6)
-    assert predict_proba(model, q[:0]).shape == (0,)
+    assert model_probabilities(model, q[:0]).shape == (0,)
 
 
 def test_time_inference_reports_what_it_measured(model: CollisionModel, q: np.ndarray) -> None:
@@ -97,5 +97,5 @@ def test_time_inference_on_cuda(model: CollisionModel, q: np.ndarray) -> None:
     assert timing.device.startswith("cuda") and timing.seconds_per_config > 0
     assert next(model.parameters()).device.type == "cpu"
     np.testing.assert_allclose(
-        predict_proba(model, q, device="cuda"), predict_proba(model, q), atol=1e-4
+        model_probabilities(model, q, device="cuda"), model_probabilities(model, q), atol=1e-4
     )

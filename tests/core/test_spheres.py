@@ -27,6 +27,9 @@ from deepcollide_core.geometry.links import HULL_MARGIN, link_geometries
 from deepcollide_core.geometry.meshes import read_obj, read_stl
 from deepcollide_core.geometry.reach import static_reach
 from deepcollide_core.kinematics import SceneKinematics, rotation_from_quaternion
+from deepcollide_core.models.base import CollisionModel, export_model, import_model
+from deepcollide_core.models.features import FeatureMap
+from deepcollide_core.models.spheres import SpheresConfig, SpheresHead
 from deepcollide_core.scene import (
     BoxObstacle,
     GenerateSpec,
@@ -104,7 +107,7 @@ def checker(scene: Scene, model: SphereModel) -> SphereChecker:
 
 
 def test_hulls_sit_where_pybullet_collides_them() -> None:
-    """A small ball outside each link's hull: PyBullet's distance is our exact hull distance
+    """A small sphere outside each link's hull: PyBullet's distance is our exact hull distance
     minus its collision margin, in the frames `link_frames` returns."""
     scene = Scene(
         robots=[Robot(base_position=(0.3, -0.2, 0), base_orientation=(0, 0, 0.4, 0.9165))]
@@ -118,7 +121,7 @@ def test_hulls_sit_where_pybullet_collides_them() -> None:
         shape = pybullet.createCollisionShape(
             pybullet.GEOM_SPHERE, radius=0.01, physicsClientId=world.client
         )
-        ball = pybullet.createMultiBody(0, shape, physicsClientId=world.client)
+        probe = pybullet.createMultiBody(0, shape, physicsClientId=world.client)
         for _ in range(2):
             q = rng.uniform(world.lower, world.upper)
             world.set_configuration(q)
@@ -134,11 +137,11 @@ def test_hulls_sit_where_pybullet_collides_them() -> None:
                     local = hull.triangles[face].mean(axis=0) + 0.02 * hull.planes[face, :3]
                     world_point = frame_rot @ local + frame_pos
                     pybullet.resetBasePositionAndOrientation(
-                        ball, world_point.tolist(), [0, 0, 0, 1], physicsClientId=world.client
+                        probe, world_point.tolist(), [0, 0, 0, 1], physicsClientId=world.client
                     )
                     points = pybullet.getClosestPoints(
                         world.robots[0],
-                        ball,
+                        probe,
                         0.2,
                         linkIndexA=geometry.link,
                         physicsClientId=world.client,
@@ -297,10 +300,10 @@ def test_static_reach_contains_the_link_in_every_configuration(model: SphereMode
 
 
 @pytest.mark.parametrize("margin", [-0.005, 0.0, 0.005])  # some arm pairs' gaps are ±1 cm
-def test_static_pruning_keeps_every_pair_whose_reach_balls_can_meet(
+def test_static_pruning_keeps_every_pair_whose_reach_spheres_can_meet(
     scene: Scene, model: SphereModel, checker: SphereChecker, margin: float
 ) -> None:
-    """Pairs recounted from `static_reach` alone: grown reach balls that overlap."""
+    """Pairs recounted from `static_reach` alone: grown reach spheres that overlap."""
     kinematics = SceneKinematics.from_scene(scene)
     rest_rot, rest_pos = (
         t[0].numpy() for t in kinematics.link_frames(torch.zeros(1, 14, dtype=torch.float64))
@@ -320,11 +323,13 @@ def test_static_pruning_keeps_every_pair_whose_reach_balls_can_meet(
     at, far, arm = np.array(anchors), np.array(reaches), np.array(robots)
     gaps = np.linalg.norm(at[:, None] - at[None], axis=2) - far[:, None] - far
     apart = np.triu(arm[:, None] != arm[None], k=1)
-    balls = [o for o in scene.obstacles if isinstance(o, SphereObstacle)]
-    ball_gaps = [np.linalg.norm(at - b.position, axis=1) - b.radius - far for b in balls]
+    sphere_obstacles = [o for o in scene.obstacles if isinstance(o, SphereObstacle)]
+    sphere_gaps = [
+        np.linalg.norm(at - s.position, axis=1) - s.radius - far for s in sphere_obstacles
+    ]
     counts = checker.pair_counts(margin)
     assert counts["arms"] == (int((gaps[apart] < 2 * margin).sum()), int(apart.sum()))
-    assert counts["balls"] == (int((np.array(ball_gaps) < margin).sum()), 3 * 16)
+    assert counts["spheres"] == (int((np.array(sphere_gaps) < margin).sum()), 3 * 16)
     assert 0 < counts["boxes"][0] < counts["boxes"][1] == 3 * 16
 
 
@@ -401,6 +406,28 @@ def test_fit_round_trips_through_json_exactly(model: SphereModel) -> None:
         ):
             assert np.array_equal(getattr(ours, name), getattr(theirs, name))
         assert ours.bound_radius == theirs.bound_radius
+
+
+def test_a_spheres_model_stored_with_ball_tensor_names_still_loads(
+    scene: Scene, model: SphereModel, labelled: tuple[np.ndarray, np.ndarray]
+) -> None:
+    """Files written before the sphere obstacles' buffers were renamed (`ball_positions`,
+    `ball_radii`) load under today's names and answer as before."""
+    kinematics = SceneKinematics.from_scene(scene)
+    config = SpheresConfig(scene.model_dump(mode="json"), {KUKA: model.to_dict()}, 0.0)
+    stored = CollisionModel(
+        "spheres", FeatureMap(kinematics, "frames"), SpheresHead(config, kinematics), {}
+    )
+    tensors, model_config = export_model(stored)
+    prefix = "head.checker."
+    old = {
+        name.replace(f"{prefix}obstacle_sphere_", f"{prefix}ball_"): value
+        for name, value in tensors.items()
+    }
+    assert {f"{prefix}ball_positions", f"{prefix}ball_radii"} <= old.keys()
+    q = torch.as_tensor(labelled[0][:50], dtype=torch.float32)
+    with torch.no_grad():
+        assert torch.equal(import_model(old, model_config)(q), stored.eval()(q))
 
 
 def test_same_seed_same_fit_and_another_seed_another() -> None:

@@ -1,4 +1,4 @@
-"""The two DeepCollide recipes on a small but real problem: one KUKA arm and a keep-out ball.
+"""The two DeepCollide recipes on a small but real problem: one KUKA arm and a keep-out sphere.
 
 Labels come from a geometric rule on the arm's link COMs (any COM within 0.45 m of a point in
 front of the arm), which the FK features can express, so a working recipe must beat the
