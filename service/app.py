@@ -34,6 +34,7 @@ from service.metrics import ServiceMetrics
 from service.middleware import (
     BodyLimitMiddleware,
     ConcurrencyLimitMiddleware,
+    InFlight,
     ResponseCounterMiddleware,
 )
 from service.model_cache import CacheKey, Evicted, ModelCache
@@ -98,6 +99,7 @@ def create_app(
     `jobs` to the ones the settings describe."""
     settings = settings if settings is not None else ServiceSettings()
     metrics = ServiceMetrics(settings.serving_latency_window)
+    in_flight = InFlight()
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -116,6 +118,7 @@ def create_app(
             metrics=metrics,
             executor=executor,
             batchers=batchers,
+            in_flight=in_flight,
             api_key_digest=key_digest(key.get_secret_value()) if key is not None else None,
             read_key_digest=(
                 key_digest(read_key.get_secret_value()) if read_key is not None else None
@@ -150,6 +153,7 @@ def create_app(
         max_requests=settings.max_concurrent_requests,
         retry_after_s=settings.retry_after_s,
         exempt=UNLIMITED_PATHS,
+        in_flight=in_flight,
     )
     app.add_middleware(ResponseCounterMiddleware, metrics=metrics)  # outermost: sees every 413
     for router in ROUTERS:

@@ -5,6 +5,11 @@ rejected before it can join, so it cannot fail anyone else's batch). The first r
 batch waits at most `max_wait_s` for company; the batch closes earlier once it holds
 `max_batch_configurations`. The forward pass runs in a worker thread, so the event loop keeps
 accepting requests meanwhile, and each caller gets back exactly the rows of its own input.
+
+A request that its caller knows to be alone (no other request in flight) has nobody to wait
+for: its batch starts at once. If it is small and finds the batcher idle it is computed on the
+event loop itself, without the thread hop either (together, most of a batch-1 answer's time);
+its metrics are those of a batch of one that waited for nothing.
 """
 
 from __future__ import annotations
@@ -51,6 +56,8 @@ class _Pending:
     q: np.ndarray
     future: asyncio.Future[BatchResult]
     enqueued_at: float
+    alone: bool
+    """Its caller was alone: a batch it opens waits for nobody."""
 
 
 class MicroBatcher:
@@ -64,6 +71,7 @@ class MicroBatcher:
         max_batch_configurations: int,
         max_wait_s: float,
         max_queue_requests: int,
+        max_inline_configurations: int = 0,
         on_batch: BatchObserver | None = None,
     ) -> None:
         self._fn = fn
@@ -71,9 +79,11 @@ class MicroBatcher:
         self._max_batch = max_batch_configurations
         self._max_wait_s = max_wait_s
         self._max_queue = max_queue_requests
+        self._max_inline = max_inline_configurations
         self._on_batch = on_batch
         self._pending: deque[_Pending] = deque()
         self._pending_configurations = 0
+        self._computing = False
         self._wakeup = asyncio.Event()
         self._closing = False
         self._task = asyncio.get_running_loop().create_task(self._run())
@@ -83,14 +93,18 @@ class MicroBatcher:
         """Requests waiting for a batch (not counting the one being computed)."""
         return len(self._pending)
 
-    async def submit(self, q: np.ndarray) -> BatchResult:
-        """Queue `q` (n, dof) for the next batch and wait for its n results."""
+    async def submit(self, q: np.ndarray, *, alone: bool = False) -> BatchResult:
+        """Queue `q` (n, dof) for the next batch and wait for its n results; when the caller
+        is `alone`, that batch starts without waiting, or with the batcher idle and n at most
+        the inline cap, `q` is computed here and now."""
         if self._closing:
             raise BatcherClosed("the model is being unloaded")
+        if alone and len(q) <= self._max_inline and not (self._pending or self._computing):
+            return self._inline(q)
         if len(self._pending) >= self._max_queue:
             raise BatcherFull(f"{len(self._pending)} requests already waiting for this model")
         future: asyncio.Future[BatchResult] = asyncio.get_running_loop().create_future()
-        self._pending.append(_Pending(q, future, time.perf_counter()))
+        self._pending.append(_Pending(q, future, time.perf_counter(), alone))
         self._pending_configurations += len(q)
         self._wakeup.set()
         return await future
@@ -112,7 +126,10 @@ class MicroBatcher:
             await self._compute(self._take_batch())
 
     async def _wait_for_company(self) -> None:
-        """Hold the batch open until it is full or its oldest request has waited long enough."""
+        """Hold the batch open until it is full or its oldest request has waited long enough
+        (at once for a request that came alone)."""
+        if self._pending[0].alone:
+            return
         deadline = self._pending[0].enqueued_at + self._max_wait_s
         while self._pending_configurations < self._max_batch and not self._closing:
             remaining = deadline - time.perf_counter()
@@ -133,10 +150,23 @@ class MicroBatcher:
         self._pending_configurations -= total
         return batch
 
+    def _inline(self, q: np.ndarray) -> BatchResult:
+        """`q` as a batch of its own, on the calling thread (the model's error raises here)."""
+        started = time.perf_counter()
+        values = self._fn(q)
+        compute_s = time.perf_counter() - started
+        self._observe(1, len(q), compute_s)
+        return BatchResult(values, 0.0, compute_s, batch_requests=1, batch_configurations=len(q))
+
+    def _observe(self, requests: int, configurations: int, compute_s: float) -> None:
+        if self._on_batch is not None:
+            self._on_batch(requests, configurations, compute_s)
+
     async def _compute(self, batch: list[_Pending]) -> None:
         started = time.perf_counter()
         stacked = batch[0].q if len(batch) == 1 else np.concatenate([item.q for item in batch])
         loop = asyncio.get_running_loop()
+        self._computing = True
         try:
             values = await loop.run_in_executor(self._executor, self._fn, stacked)
         except Exception as exc:  # the model failed: every request of this batch gets the error
@@ -144,9 +174,10 @@ class MicroBatcher:
                 if not item.future.done():
                     item.future.set_exception(exc)
             return
+        finally:
+            self._computing = False
         compute_s = time.perf_counter() - started
-        if self._on_batch is not None:
-            self._on_batch(len(batch), len(stacked), compute_s)
+        self._observe(len(batch), len(stacked), compute_s)
         offset = 0
         for item in batch:
             n = len(item.q)

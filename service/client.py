@@ -45,13 +45,15 @@ class ApiError(Exception):
 class SegmentCheck:
     """`POST /predict/segments`' answer: per segment whether it is free and where (fraction
     0..1 along it) its first colliding point lies; how many points were checked, how many of
-    them PyBullet re-checked, and the decision threshold applied."""
+    them PyBullet re-checked, the decision threshold applied, and at a safety level the
+    OR-terms answered without a certificate of their own (None without one)."""
 
     free: np.ndarray  # (m,) bool
     first_collision: list[float | None]
     configurations: int
     verified: int
     threshold: float
+    uncertified_terms: list[str] | None = None
 
 
 class JobFailed(Exception):
@@ -224,13 +226,16 @@ class DeepCollideClient:
         safety: float | None = None,
         threshold: float | None = None,
         verify: bool = False,
+        earliest: bool = True,
         binary: bool = True,
     ) -> SegmentCheck:
         """Edge checks for a planner: `segments` is (m, 2, dof) radians, [q_start, q_end] per
         edge; the server checks points at most `resolution` rad apart per joint (endpoints
-        included), all in one batch. `safety`/`threshold`/`verify` as for `predict`."""
+        included). `safety`/`threshold`/`verify` as for `predict`; `earliest=False` lets a
+        segment's `first_collision` be any colliding point (found sooner)."""
         options = self._decision_options(model_id, "cpu", threshold, safety, verify)
         options["resolution"] = resolution
+        options["earliest"] = earliest
         answer = self._post_array(
             "/predict/segments", options, np.asarray(segments), binary, "segments"
         )
@@ -240,6 +245,7 @@ class DeepCollideClient:
             configurations=answer["configurations"],
             verified=answer["verified"],
             threshold=answer["threshold"],
+            uncertified_terms=answer.get("uncertified_terms"),
         )
 
     def _decision_options(

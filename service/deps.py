@@ -23,6 +23,7 @@ from deepcollide_core.registry import Registry
 from service.batcher import BatcherPool, MicroBatcher
 from service.jobs import JobBackend
 from service.metrics import ServiceMetrics
+from service.middleware import InFlight
 from service.model_cache import ModelCache
 from service.settings import ServiceSettings
 
@@ -45,6 +46,8 @@ class ServiceState:
     metrics: ServiceMetrics
     executor: ThreadPoolExecutor
     batchers: BatcherPool = field(default_factory=BatcherPool)
+    in_flight: InFlight = field(default_factory=InFlight)
+    """The concurrency limit's count of requests being handled (shared with the middleware)."""
     warm: threading.Event = field(default_factory=threading.Event)
     """Set once the start-up warm-up has finished (or had nothing to do)."""
     admission: asyncio.Lock = field(default_factory=asyncio.Lock)
@@ -69,15 +72,30 @@ class ServiceState:
                 max_batch_configurations=settings.micro_batch_max_configurations,
                 max_wait_s=settings.max_wait_ms / 1e3,
                 max_queue_requests=settings.batcher_queue_requests,
+                max_inline_configurations=settings.inline_max_configurations,
                 on_batch=partial(self.metrics.observe_batch, *key[:2]),
             )
 
         return self.batchers.get(key, predictor, create)
 
+    async def alone(self) -> bool:
+        """No request but the caller's is being handled, so none could join its batch. Asked
+        after one turn of the event loop: requests that arrived together with the caller's
+        (their first steps scheduled behind it) have been counted by then."""
+        await asyncio.sleep(0)
+        return self.in_flight.count <= 1
 
-def get_state(request: Request) -> ServiceState:
+
+def state_of(request: Request) -> ServiceState:
+    """The `ServiceState` of the app answering `request`."""
     state: ServiceState = request.app.state.service
     return state
+
+
+# The dependencies are coroutines: FastAPI runs a plain `def` dependency in a worker thread,
+# a thread hop per dependency and request for nothing.
+async def get_state(request: Request) -> ServiceState:
+    return state_of(request)
 
 
 StateDep = Annotated[ServiceState, Depends(get_state)]
@@ -100,7 +118,7 @@ def _refuse() -> HTTPException:
     )
 
 
-def require_api_key(
+async def require_api_key(
     state: StateDep, provided: Annotated[str | None, Security(_api_key_header)]
 ) -> None:
     """401 unless the configured key was sent; open when no key is configured."""
@@ -108,16 +126,32 @@ def require_api_key(
         raise _refuse()
 
 
-def require_read_key(
-    state: StateDep, provided: Annotated[str | None, Security(_api_key_header)]
-) -> None:
+def check_read_key(state: ServiceState, provided: str | None) -> None:
     """401 unless the read key or the admin key was sent; open when no read key is set."""
     expected = state.read_key_digest
     if expected is not None and not _matches(provided, expected, state.api_key_digest):
         raise _refuse()
 
 
+async def require_read_key(
+    state: StateDep, provided: Annotated[str | None, Security(_api_key_header)]
+) -> None:
+    check_read_key(state, provided)
+
+
+def reader_state(request: Request) -> ServiceState:
+    """`state_of(request)` once `check_read_key` passes: what the predict routes call instead
+    of depending on `StateDep` and `ReadKeyDep`, whose resolution by FastAPI costs as much as a
+    batch-1 forward pass. Such a route declares `READ_KEY_SECURITY` for its OpenAPI entry."""
+    state = state_of(request)
+    check_read_key(state, request.headers.get(API_KEY_HEADER))
+    return state
+
+
 ApiKeyDep = Depends(require_api_key)
 """Use as `dependencies=[ApiKeyDep]` on mutating routes."""
 ReadKeyDep = Depends(require_read_key)
 """Use as `dependencies=[ReadKeyDep]` on the routers of reading routes."""
+READ_KEY_SECURITY: list[dict[str, list[str]]] = [{_api_key_header.scheme_name: []}]
+"""The OpenAPI `security` of a route guarded by `ReadKeyDep`, for routes that call
+`reader_state` instead."""

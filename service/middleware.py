@@ -8,6 +8,7 @@ a JSON error, and our contract is `{"detail": ...}` on every error; hence `BodyL
 from __future__ import annotations
 
 from collections.abc import Mapping
+from dataclasses import dataclass
 
 from fastapi import HTTPException
 from fastapi.responses import JSONResponse
@@ -61,41 +62,56 @@ class BodyLimitMiddleware:
         await self.app(scope, counting_receive, send)
 
 
+@dataclass
+class InFlight:
+    """Requests being handled now, probes and metrics excepted: what the concurrency limit
+    counts, and how a predict route knows that no other request could share its batch."""
+
+    count: int = 0
+
+
 class ConcurrencyLimitMiddleware:
     """503 + Retry-After, at once, for a request arriving while `max_requests` others are being
     handled; the paths in `exempt` (health probes, metrics) are always answered.
 
-    One event loop runs every request, so a plain counter is exact. Unlike uvicorn's
-    `--limit-concurrency` (which counts connections and answers text/plain without
-    Retry-After), this answers the API's JSON error with the retry hint.
+    One event loop runs every request, so a plain counter (`in_flight`, shared with the
+    routes) is exact. Unlike uvicorn's `--limit-concurrency` (which counts connections and
+    answers text/plain without Retry-After), this answers the API's JSON error with the retry
+    hint.
     """
 
     def __init__(
-        self, app: ASGIApp, max_requests: int, retry_after_s: int, exempt: frozenset[str]
+        self,
+        app: ASGIApp,
+        max_requests: int,
+        retry_after_s: int,
+        exempt: frozenset[str],
+        in_flight: InFlight,
     ) -> None:
         self.app = app
         self.max_requests = max_requests
         self.retry_after_s = retry_after_s
         self.exempt = exempt
-        self.in_flight = 0
+        self.in_flight = in_flight
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http" or scope["path"] in self.exempt:
             await self.app(scope, receive, send)
             return
-        if self.in_flight >= self.max_requests:
+        in_flight = self.in_flight
+        if in_flight.count >= self.max_requests:
             busy = JSONResponse(
-                {"detail": f"{self.in_flight} requests in progress, the most this server takes"},
+                {"detail": f"{in_flight.count} requests in progress, the most this server takes"},
                 status_code=503,
                 headers={"Retry-After": str(self.retry_after_s)},
             )
             await busy(scope, receive, send)
             return
-        self.in_flight += 1
+        in_flight.count += 1
         try:
             await self.app(scope, receive, send)
         finally:
-            self.in_flight -= 1
+            in_flight.count -= 1
 
 
 class ResponseCounterMiddleware:

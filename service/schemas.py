@@ -92,6 +92,9 @@ class SegmentOptions(DecisionOptions):
         float, Field(ge=MIN_RESOLUTION_RAD, le=MAX_RESOLUTION_RAD, allow_inf_nan=False)
     ] = 0.05
     """Largest joint step (radians) between checked points; both endpoints are checked."""
+    earliest: bool = True
+    """`first_collision` is each segment's smallest colliding fraction; false: any colliding
+    point found first (enough for a planner that only asks "free?", and sooner)."""
 
 
 Segment = Annotated[list[list[FiniteFloat]], Field(min_length=2, max_length=2)]
@@ -131,7 +134,8 @@ class SegmentsResponse(BaseModel):
     free: list[bool]
     """Per segment: every checked point is free."""
     first_collision: list[float | None]
-    """Per segment: the fraction (0..1) along it of its first colliding point, or null."""
+    """Per segment: the fraction (0..1) along it of its first colliding point (with
+    `earliest: false`, of a colliding point), or null."""
     configurations: int
     """Points checked over all segments (endpoints included)."""
     verified: int

@@ -141,6 +141,11 @@ class ServiceSettings(BaseSettings):
     `GET /models/{id}/metrics`."""
     job_policy: JobPolicy = Field(default_factory=JobPolicy)
     """Timeout, TTLs and retries of the training jobs this service enqueues."""
+    inline_max_configurations: int = Field(default=64, ge=0)
+    """A predict request of at most this many configurations (a segments request of at most
+    this many points) that arrives while no other request is being handled is answered on the
+    event loop itself, without a thread hop; 0 turns this off. (Any request that arrives alone
+    skips the micro-batch wait.)"""
 
     @model_validator(mode="after")
     def _refuse_placeholder_key(self) -> ServiceSettings:

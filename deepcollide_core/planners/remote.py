@@ -20,7 +20,7 @@ from deepcollide_core.planners.edges import DEFAULT_RESOLUTION, EdgeChecker
 
 __all__ = ["RemoteEdges", "ServiceError"]
 
-NPY_MEDIA_TYPE = "application/x-npy"
+_NPY_MEDIA_TYPE = "application/x-npy"
 
 
 class ServiceError(DeepCollideError):
@@ -77,15 +77,17 @@ class RemoteEdges(EdgeChecker):
         answer: dict[str, Any] = response.json()
         return answer
 
-    def first_collision(self, start: np.ndarray, end: np.ndarray) -> float | None:
+    def first_collision(
+        self, start: np.ndarray, end: np.ndarray, earliest: bool = True
+    ) -> float | None:
         buffer = io.BytesIO()
         np.save(buffer, np.stack([start, end])[None].astype(np.float64), allow_pickle=False)
         answer = self._call(
             "POST",
             "/predict/segments",
-            params=self._params,
+            params={**self._params, "earliest": earliest},
             content=buffer.getvalue(),
-            headers={"Content-Type": NPY_MEDIA_TYPE},
+            headers={"Content-Type": _NPY_MEDIA_TYPE},
         )
         self.configurations += answer["configurations"]
         self.verified += answer["verified"]

@@ -4,14 +4,20 @@ Decoding and validation run per request, before the batcher, so one bad request 
 422 on its own and never fails a batch shared with others. The `.npy` forms exist because
 parsing 20k x 21 JSON numbers costs far more than the forward pass; their options are query
 parameters (listed in the OpenAPI schema) and their answers are JSON too.
+
+A small request is decoded, validated and (when no other request is in flight) answered on
+the event loop: at batch 1 every thread hop and the micro-batch wait cost more than the work.
 """
 
 from __future__ import annotations
 
 import asyncio
+import math
 import time
 from collections.abc import Callable, Mapping
-from typing import Any, Literal, TypeVar, cast
+from dataclasses import dataclass
+from functools import partial
+from typing import Any, Generic, Literal, TypeVar, cast
 
 import anyio.to_thread
 import numpy as np
@@ -20,9 +26,9 @@ from pydantic import BaseModel, ValidationError
 
 from deepcollide_core.errors import InvalidInput
 from deepcollide_core.predictor import Predictor, resolve_device
-from deepcollide_core.segments import TooManyPoints
+from deepcollide_core.segments import TooManyPoints, points_needed
 from service.decoding import JSON_MEDIA_TYPE, NPY_MEDIA_TYPE, load_npy, located, media_type
-from service.deps import ReadKeyDep, ServiceState, StateDep
+from service.deps import READ_KEY_SECURITY, ServiceState, reader_state
 from service.errors import error_responses, input_error
 from service.schemas import (
     MAX_CONFIGURATIONS_CONTEXT,
@@ -38,10 +44,33 @@ from service.schemas import (
 JSON_ONLY_OPTIONS = frozenset({"return_gradient"})
 """Options the `.npy` form refuses with a reason (instead of a bare "extra field")."""
 
-router = APIRouter(tags=["predict"], dependencies=[ReadKeyDep], responses=error_responses(401))
+# No FastAPI dependencies here (see `reader_state`): the routes check the read key themselves.
+router = APIRouter(tags=["predict"], responses=error_responses(401))
+
+INLINE_BODY_BYTES = 16 * 1024
+"""Bodies up to this size are decoded and validated on the event loop, larger ones in a worker
+thread: a thread hop costs more than ~30 JSON or ~90 `.npy` configurations of 21 joints."""
 
 Options = TypeVar("Options", bound=DecisionOptions)
+Result = TypeVar("Result")
 Decoded = tuple[Options, np.ndarray]
+
+
+@dataclass(frozen=True)
+class Parsed(Generic[Options]):
+    """A decoded request: its options, its array, and where the options came from."""
+
+    options: Options
+    array: np.ndarray
+    where: str
+    """"body" (JSON) or "query" (`.npy`): the `loc` prefix of the options' errors."""
+    small: bool
+    """At most `INLINE_BODY_BYTES`: its decoding and validation ran on the event loop."""
+
+
+async def run_sized(small: bool, fn: Callable[..., Result], *args: Any) -> Result:
+    """`fn(*args)` on the event loop for a small request, in a worker thread otherwise."""
+    return fn(*args) if small else await anyio.to_thread.run_sync(fn, *args)
 
 
 def _query_options(model: type[Options], query: Mapping[str, str]) -> Options:
@@ -100,22 +129,23 @@ async def decode(
     request: Request,
     from_json: Callable[[bytes], Decoded[Options]],
     from_npy: Callable[[bytes, Mapping[str, str]], Decoded[Options]],
-) -> tuple[Options, np.ndarray, str]:
-    """(options, array, where the options came from: "body" or "query"), decoded off the
-    event loop by the route's JSON or `.npy` decoder; 415 for any other Content-Type."""
+) -> Parsed[Options]:
+    """The request decoded by the route's JSON or `.npy` decoder (off the event loop unless
+    the body is small); 415 for any other Content-Type."""
     kind = media_type(request)
     body = await request.body()
+    small = len(body) <= INLINE_BODY_BYTES
     if kind == NPY_MEDIA_TYPE:
-        options, array = await anyio.to_thread.run_sync(from_npy, body, request.query_params)
-        return options, array, "query"
+        options, array = await run_sized(small, from_npy, body, request.query_params)
+        return Parsed(options, array, "query", small)
     if kind == JSON_MEDIA_TYPE:
         if request.query_params:
             name = next(iter(request.query_params))
             raise input_error(
                 ["query", name], "query parameters go in the JSON body", "extra_forbidden"
             )
-        options, array = await anyio.to_thread.run_sync(from_json, body)
-        return options, array, "body"
+        options, array = await run_sized(small, from_json, body)
+        return Parsed(options, array, "body", small)
     raise HTTPException(
         415, f"Content-Type must be {JSON_MEDIA_TYPE} or {NPY_MEDIA_TYPE}, got {kind!r}"
     )
@@ -151,8 +181,18 @@ def _uncertified(predictor: Predictor, safety: float | None) -> list[str] | None
     return None if safety is None else predictor.uncertified_terms(safety)
 
 
+def _points(segments: np.ndarray, resolution: float) -> float:
+    """The points `check_segments` would answer at most; inf where they cannot be counted
+    (non-finite values: `check_segments` then says what is wrong)."""
+    try:
+        return points_needed(segments, resolution)
+    except InvalidInput:
+        return math.inf
+
+
 def _openapi(body: type[BaseModel], options: type[BaseModel], npy: str) -> dict[str, Any]:
-    """Both body forms, and the `.npy` form's query parameters (one per option field)."""
+    """Both body forms, the `.npy` form's query parameters (one per option field), and the
+    read key the route checks itself."""
     schema = options.model_json_schema()
     required = set(schema.get("required", ()))
     parameters = [
@@ -169,6 +209,7 @@ def _openapi(body: type[BaseModel], options: type[BaseModel], npy: str) -> dict[
         for name, field in schema["properties"].items()
     ]
     return {
+        "security": READ_KEY_SECURITY,
         "parameters": parameters,
         "requestBody": {
             "required": True,
@@ -190,19 +231,17 @@ def _openapi(body: type[BaseModel], options: type[BaseModel], npy: str) -> dict[
     openapi_extra=_openapi(PredictRequest, PredictOptions, "(n, dof)"),
     responses=error_responses(404, 409, 415, 422, 503),
 )
-async def predict(request: Request, state: StateDep) -> PredictResponse:
+async def predict(request: Request) -> PredictResponse:
     """Collision flags for a batch of configurations (radians, robot-major); with
     `return_gradient` (JSON only) also d(collision logit)/dq per configuration."""
     started = time.perf_counter()
+    state = reader_state(request)
     cap = state.settings.max_batch_configurations
-    options, q, where = await decode(
-        request,
-        lambda body: _predict_json(body, cap),
-        lambda body, query: _predict_npy(body, query, cap),
-    )
+    parsed = await decode(request, partial(_predict_json, cap=cap), partial(_predict_npy, cap=cap))
+    options, q, where = parsed.options, parsed.array, parsed.where
     predictor, device, threshold = await target(state, options, where)
     try:
-        validated = await anyio.to_thread.run_sync(predictor.validate, q)
+        validated = await run_sized(parsed.small, predictor.validate, q)
     except InvalidInput as exc:
         raise input_error(
             ["body"] if where == "query" else ["body", "configurations"], str(exc)
@@ -211,7 +250,8 @@ async def predict(request: Request, state: StateDep) -> PredictResponse:
     if isinstance(options, PredictRequest) and options.return_gradient:
         loop = asyncio.get_running_loop()
         gradient = loop.run_in_executor(state.executor, predictor.logit_gradient, validated)
-    result = await state.batcher(predictor, options.safety is not None).submit(validated)
+    batcher = state.batcher(predictor, options.safety is not None)
+    result = await batcher.submit(validated, alone=await state.alone())
     if options.verify:  # PyBullet re-checks the uncertain band, off the event loop
         answer = await anyio.to_thread.run_sync(
             predictor.decide, validated, result.values, threshold, True
@@ -243,27 +283,34 @@ async def predict(request: Request, state: StateDep) -> PredictResponse:
     openapi_extra=_openapi(SegmentsRequest, SegmentOptions, "(m, 2, dof)"),
     responses=error_responses(404, 409, 415, 422, 503),
 )
-async def predict_segments(request: Request, state: StateDep) -> SegmentsResponse:
+async def predict_segments(request: Request) -> SegmentsResponse:
     """Edge checks for planners: each straight segment [q_start, q_end] is sampled at most
     `resolution` rad apart per joint (endpoints included) and every point answered in one
     batch; a segment is free iff all its points are."""
     started = time.perf_counter()
-    options, segments, where = await decode(request, _segments_json, _segments_npy)
+    state = reader_state(request)
+    parsed = await decode(request, _segments_json, _segments_npy)
+    options, segments, where = parsed.options, parsed.array, parsed.where
     predictor, device, _ = await target(state, options, where)  # refusals first
-    cap = state.settings.max_segment_points
-    loop = asyncio.get_running_loop()
+    check = partial(
+        predictor.check_segments,
+        segments,
+        options.resolution,
+        threshold=options.threshold,
+        safety=options.safety,
+        verify=options.verify,
+        earliest=options.earliest,
+        max_points=state.settings.max_segment_points,
+    )
+    # PyBullet's re-checks (verify) take unbounded time: never on the event loop.
+    small = not options.verify and (
+        _points(segments, options.resolution) <= state.settings.inline_max_configurations
+    )
     try:
-        answer = await loop.run_in_executor(
-            state.executor,
-            lambda: predictor.check_segments(
-                segments,
-                options.resolution,
-                threshold=options.threshold,
-                safety=options.safety,
-                verify=options.verify,
-                max_points=cap,
-            ),
-        )
+        if small and await state.alone():
+            answer = check()
+        else:
+            answer = await asyncio.get_running_loop().run_in_executor(state.executor, check)
     except TooManyPoints as exc:
         raise input_error(
             ["body"] if where == "query" else ["body", "segments"],

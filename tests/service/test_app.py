@@ -29,6 +29,7 @@ def test_openapi_lists_the_query_parameters_of_the_binary_bodies(client: TestCli
             "safety",
             "verify",
             "resolution",
+            "earliest",
         },
     }
     for path, names in expected.items():
@@ -39,6 +40,19 @@ def test_openapi_lists_the_query_parameters_of_the_binary_bodies(client: TestCli
         assert NPY in operation["requestBody"]["content"]
     gradient = paths["/predict"]["post"]["requestBody"]["content"]["application/json"]
     assert "return_gradient" in gradient["schema"]["properties"]
+
+
+def test_the_predict_routes_document_the_read_key_they_check_themselves(
+    client: TestClient,
+) -> None:
+    """The predict routes check the read key without FastAPI's dependency (see
+    `deps.reader_state`); their OpenAPI entries still say they need it, as other reads do."""
+    paths = client.get("/openapi.json").json()["paths"]
+    guarded = paths["/models"]["get"]["security"]
+    assert guarded
+    for path in ("/predict", "/predict/segments"):
+        assert paths[path]["post"]["security"] == guarded, path
+        assert "401" in paths[path]["post"]["responses"], path
 
 
 def test_the_docs_pages_load_their_assets_from_this_server(client: TestClient) -> None:

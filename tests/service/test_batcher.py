@@ -286,3 +286,157 @@ def test_any_arrival_order_answers_each_request_with_its_own_rows(
     for q, answer in zip(inputs, run(main), strict=True):
         assert answer.shape == (len(q),)
         np.testing.assert_array_equal(answer, score(q))
+
+
+class ThreadRecorder(Recorder):
+    """A `Recorder` that also remembers which thread ran each batch."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.threads: list[threading.Thread] = []
+
+    def __call__(self, q: np.ndarray) -> np.ndarray:
+        self.threads.append(threading.current_thread())
+        return super().__call__(q)
+
+
+def test_a_small_request_alone_is_answered_inline_as_a_batch_of_its_own() -> None:
+    recorder = ThreadRecorder()
+    observed: list[tuple[int, int]] = []
+    q = rows(3, 0)
+
+    async def main(executor: ThreadPoolExecutor) -> None:
+        batcher = MicroBatcher(
+            recorder,
+            executor=executor,
+            max_batch_configurations=100,
+            max_wait_s=30.0,  # a batched request would wait this long for company
+            max_queue_requests=10,
+            max_inline_configurations=3,
+            on_batch=lambda requests, configs, _s: observed.append((requests, configs)),
+        )
+        result = await batcher.submit(q, alone=True)
+        np.testing.assert_array_equal(result.values, score(q))
+        assert (result.queue_wait_s, result.batch_requests, result.batch_configurations) == (
+            0.0,
+            1,
+            3,
+        )
+        assert result.compute_s > 0
+        await batcher.close()
+
+    run(main)
+    assert recorder.threads == [threading.current_thread()]  # the loop's thread: no hop
+    assert observed == [(1, 3)]
+
+
+def test_inline_needs_the_caller_alone_a_small_request_and_an_idle_batcher() -> None:
+    """Too large, not alone, or arriving while a batch waits for company or computes: the
+    request joins the batcher and its pass runs in the executor."""
+    gate = threading.Event()
+    recorder = ThreadRecorder()
+    recorder.gate = gate
+
+    async def main(executor: ThreadPoolExecutor) -> None:
+        batcher = MicroBatcher(
+            recorder,
+            executor=executor,
+            max_batch_configurations=100,
+            max_wait_s=0.0,
+            max_queue_requests=10,
+            max_inline_configurations=3,
+        )
+        gate.set()
+        await batcher.submit(rows(4, 0), alone=True)  # over the inline cap
+        await batcher.submit(rows(1, 1), alone=False)  # others are in flight
+        gate.clear()
+        computing = asyncio.ensure_future(batcher.submit(rows(1, 2)))
+        while batcher.queued or not recorder.threads[2:]:  # its pass is in the executor
+            await asyncio.sleep(0.001)
+        behind = asyncio.ensure_future(batcher.submit(rows(1, 3), alone=True))
+        await asyncio.sleep(0.01)
+        assert not behind.done()  # queued behind the running pass, not answered inline
+        gate.set()
+        np.testing.assert_array_equal((await behind).values, score(rows(1, 3)))
+        await computing
+        await batcher.close()
+
+    run(main)
+    assert recorder.sizes == [4, 1, 1, 1]
+    assert threading.current_thread() not in recorder.threads
+
+
+def test_an_inline_failure_is_the_callers_and_the_batcher_goes_on() -> None:
+    calls: list[int] = []
+
+    def flaky(q: np.ndarray) -> np.ndarray:
+        calls.append(len(q))
+        if len(calls) == 1:
+            raise RuntimeError("device fell over")
+        return score(q)
+
+    async def main(executor: ThreadPoolExecutor) -> None:
+        batcher = MicroBatcher(
+            flaky,
+            executor=executor,
+            max_batch_configurations=100,
+            max_wait_s=0.0,
+            max_queue_requests=10,
+            max_inline_configurations=10,
+        )
+        with pytest.raises(RuntimeError, match="fell over"):
+            await batcher.submit(rows(2, 0), alone=True)
+        ok = await batcher.submit(rows(2, 1), alone=True)
+        np.testing.assert_array_equal(ok.values, score(rows(2, 1)))
+        await batcher.close()
+        with pytest.raises(BatcherClosed):
+            await batcher.submit(rows(1, 0), alone=True)
+
+    run(main)
+    assert calls == [2, 2]
+
+
+def test_a_request_alone_joins_a_batch_that_waits_for_company() -> None:
+    recorder = ThreadRecorder()
+
+    async def main(executor: ThreadPoolExecutor) -> None:
+        batcher = MicroBatcher(
+            recorder,
+            executor=executor,
+            max_batch_configurations=100,
+            max_wait_s=0.2,
+            max_queue_requests=10,
+            max_inline_configurations=10,
+        )
+        waiting = asyncio.ensure_future(batcher.submit(rows(1, 0)))
+        await asyncio.sleep(0)  # queued: its batch is open
+        joined = await batcher.submit(rows(2, 1), alone=True)
+        assert joined.batch_requests == (await waiting).batch_requests == 2
+        await batcher.close()
+
+    run(main)
+    assert recorder.sizes == [3]
+
+
+def test_a_request_alone_too_large_for_inline_opens_a_batch_that_waits_for_nobody() -> None:
+    recorder = ThreadRecorder()
+
+    async def main(executor: ThreadPoolExecutor) -> float:
+        batcher = MicroBatcher(
+            recorder,
+            executor=executor,
+            max_batch_configurations=100,
+            max_wait_s=30.0,
+            max_queue_requests=10,
+            max_inline_configurations=1,
+        )
+        started = time.perf_counter()
+        result = await batcher.submit(rows(2, 0), alone=True)
+        elapsed = time.perf_counter() - started
+        assert result.batch_requests == 1
+        await batcher.close()
+        return elapsed
+
+    assert run(main) < 5.0  # not the 30 s a batch waits for company
+    assert recorder.sizes == [2]
+    assert threading.current_thread() not in recorder.threads  # in the executor

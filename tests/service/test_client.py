@@ -90,6 +90,7 @@ def test_predict_binary_and_json_agree_with_the_predictor(
         "verified",
         "latency_ms",
         "gradient",
+        "uncertified_terms",
     }
     safe = dc.predict_raw(model_id, q, safety=0.999, verify=True)
     stored = dc.model(model_id)["evaluation"]["operating_points"]

@@ -105,19 +105,29 @@ def test_answers_are_the_predictors_and_the_client_types_them(
 ) -> None:
     rng = np.random.default_rng(11)
     segments = rng.uniform(tiny_predictor.lower, tiny_predictor.upper, (20, 2, 7)) * 0.3
-    expected = tiny_predictor.check_segments(segments, 0.1, safety=0.995)
+    uncertified = tiny_predictor.uncertified_terms(0.995)
     with serve(settings_for(root)) as http:
         dc = DeepCollideClient("http://testserver", http_client=http)
         for binary in (True, False):
-            answer = dc.check_segments(
-                tiny_model.model_id, segments, 0.1, safety=0.995, binary=binary
-            )
-            assert answer.free.dtype == np.bool_
-            np.testing.assert_array_equal(answer.free, expected.free)
-            assert answer.first_collision == pytest.approx(expected.first_collision)
-            assert answer.configurations == expected.configurations
-            assert answer.threshold == pytest.approx(expected.threshold)
-            assert answer.verified == 0
+            for earliest in (True, False):  # False: any colliding point, as the walk finds it
+                expected = tiny_predictor.check_segments(
+                    segments, 0.1, safety=0.995, earliest=earliest
+                )
+                answer = dc.check_segments(
+                    tiny_model.model_id,
+                    segments,
+                    0.1,
+                    safety=0.995,
+                    earliest=earliest,
+                    binary=binary,
+                )
+                assert answer.free.dtype == np.bool_
+                np.testing.assert_array_equal(answer.free, expected.free)
+                assert answer.first_collision == pytest.approx(expected.first_collision)
+                assert answer.configurations == expected.configurations
+                assert answer.threshold == pytest.approx(expected.threshold)
+                assert answer.verified == 0
+                assert answer.uncertified_terms == uncertified
 
 
 @pytest.mark.parametrize(
