@@ -27,9 +27,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import statistics
-import subprocess
 import time
 from collections.abc import Callable
 from functools import partial
@@ -39,6 +37,7 @@ from typing import Any
 import numpy as np
 import torch
 from precision import requests
+from report import machine
 
 from deepcollide_core.pipeline import run_training
 from deepcollide_core.predictor import Predictor
@@ -95,14 +94,6 @@ def best_seconds(call: Callable[[], Any], repeats: int) -> float:
         call()
         best = min(best, time.perf_counter() - began)
     return best
-
-
-def cpu_name() -> str:
-    try:
-        lines = subprocess.run(["lscpu"], capture_output=True, text=True).stdout.splitlines()
-    except OSError:
-        return platform.processor()
-    return next((line.split(":", 1)[1].strip() for line in lines if "Model name" in line), "?")
 
 
 def edge_rows(
@@ -193,11 +184,16 @@ def main(argv: list[str] | None = None) -> int:
         edges = planner_edges(world, predictor, 64 if args.quick else args.edges, seed=0)
         rows = edge_rows(predictor, world, edges)
         rows += batch_rows(predictor, world) + [rejected_row(predictor, world, edges)]
-    print(f"model {model_id}, {len(edges)} edges, one thread, CPU: {cpu_name()}")
+    print(f"model {model_id}, {len(edges)} edges, one thread, CPU: {machine()['cpu']}")
     print(table(rows))
     out = OUT / ("edges-quick.json" if args.quick else "edges.json")
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"model_id": model_id, "cpu": cpu_name(), "rows": rows}, indent=1))
+    command = "python benchmarks/edges.py" + (" --quick" if args.quick else "")
+    if args.hidden:
+        command += f" --hidden {args.hidden}"
+    results = {"command": command, "machine": machine(), "model_id": model_id}
+    results |= {"edges": len(edges), "rows": rows}
+    out.write_text(json.dumps(results, indent=1))
     return 0
 
 

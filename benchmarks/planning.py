@@ -115,9 +115,11 @@ class Timed(EdgeChecker):
         self.edges = 0
         self.edge_seconds = 0.0
 
-    def first_collision(self, start: np.ndarray, end: np.ndarray) -> float | None:
+    def first_collision(
+        self, start: np.ndarray, end: np.ndarray, earliest: bool = True
+    ) -> float | None:
         began = time.process_time()
-        hit = self.inner.first_collision(start, end)
+        hit = self.inner.first_collision(start, end, earliest)
         self.edge_seconds += time.process_time() - began
         self.edges += 1
         return hit

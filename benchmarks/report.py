@@ -11,6 +11,7 @@ wrote the file, the machine, the batch sizes and the file itself:
 | `profile` | `latency-profile.json` | `benchmarks/latency.py --profile` |
 | `scaling` | `precision.json` (its `results.scaling`) | `benchmarks/precision.py --obstacles …` |
 | `serving` | `serving.json` | `benchmarks/serving.py` |
+| `edges` | `edges.json` | `benchmarks/edges.py` |
 
 A region whose file is missing is left as it is (and named on stderr), so `make bench` can run
 a subset. The files a table was rendered from are copied to `--keep` (docs/results/bench by
@@ -406,16 +407,42 @@ def render_serving(data: dict[str, Any], path: Path) -> str:
             number(cell["us_per_config"], 2),
             number(cell["p50_ms"]),
             number(cell["p99_ms"]),
-            f"{pybullet / cell['us_per_config']:.1f}×",
+            f"{cell.get('pybullet_us', pybullet) / cell['us_per_config']:.1f}×",
         ]
         for cell in data["cells"]
     ]
-    header = ["route", "body", "batch", "clients", "requests", "configs/s", "µs/config"]
+    header = ["route", "body", "batch", "clients", "requests", "items/s", "µs/item"]
     header += ["p50 ms", "p99 ms", "× PyBullet"]
     details = (
         f"{data.get('model', 'model not recorded')}; one `python -m service` process, clients on "
-        f"the same machine (loopback); PyBullet {pybullet:.0f} µs/config in the same run"
+        f"the same machine (loopback); an item is a configuration (an edge for "
+        f"`/predict/segments`); PyBullet {pybullet:.0f} µs/config in the same run"
     )
+    if "pybullet_us_per_edge" in data:
+        details += f" and {data['pybullet_us_per_edge']:.0f} µs per edge with early exit"
+    return "\n".join([*table(header, rows), "", provenance(data, path, details)])
+
+
+def render_edges(data: dict[str, Any], path: Path) -> str:
+    """A planner's calls (edges, small batches) against PyBullet on the same work (edges.py)."""
+    rows = []
+    for row in data["rows"]:
+        if row["ratio"] is None:  # a count, not a time
+            continue
+        rows.append(
+            [
+                row["call"],
+                number(row["ours_us"]),
+                number(row["pybullet_us"]),
+                f"{row['ratio']:.1f}×",
+            ]
+        )
+    counts = [row for row in data["rows"] if row["ratio"] is None]
+    details = f"{data.get('model_id', 'model not recorded')}, one thread, {data.get('edges')} edges"
+    details += "".join(
+        f"; {row['call']}: {row['ours_us']} / {row['pybullet_us']}" for row in counts
+    )
+    header = ["call", "ours µs", "PyBullet µs", "× PyBullet"]
     return "\n".join([*table(header, rows), "", provenance(data, path, details)])
 
 
@@ -426,6 +453,7 @@ SECTIONS: dict[str, tuple[str, Renderer]] = {
     "profile": ("latency-profile.json", render_profile),
     "scaling": ("precision.json", render_scaling),
     "serving": ("serving.json", render_serving),
+    "edges": ("edges.json", render_edges),
 }
 """Region name → (results file, renderer)."""
 

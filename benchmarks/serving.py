@@ -1,55 +1,84 @@
-"""HTTP /predict throughput and latency against PyBullet on the same configurations.
+"""HTTP latency and throughput of the default model through uvicorn, beside PyBullet.
 
-Starts `python -m service` (uvicorn, one process) on a free loopback port over a registry that
-holds the paper's 21-DoF network (3 arms, |L| = 12, hidden 256: 1.04 M parameters). The network
-is trained briefly here — serving speed depends on its size, not on its accuracy. Then, for
-JSON and binary (.npy) bodies, batch sizes 1/64/1k/20k and 1/8/32 concurrent clients, it sends
-requests for a fixed time and reports configurations/s, µs per configuration and request
-latency p50/p99. PyBullet labels configurations of the same scene in the same run, one core.
+Starts `python -m service` (uvicorn, one process, default settings) on a free loopback port
+over benchmarks/out/registry, serving the 30k-label default model of the paper's seed-0 21-DoF
+scene (`deepcollide-links`, the model `benchmarks/edges.py` and `benchmarks/precision.py` train
+for that row; trained here if missing). Clients are keep-alive httpx clients (the typed
+`DeepCollideClient`) on the same machine. Two parts:
 
-    python benchmarks/serving.py            # every cell, ~3 min on 2 cores
-    python benchmarks/serving.py --quick    # batch 64/1k, concurrency 1/8
+- latency, one client: `/predict` batch 1 as JSON and as `.npy`, and `/predict/segments` with
+  one planner edge (1.5 rad from a free configuration, 0.05 rad, safety 0.995 (threshold 0.5
+  with `--quick`), `earliest` off: a planner's "free?"), p50/p99 over the window; PyBullet on
+  the same work (one configuration; the same edge point by point with early exit);
+- throughput: JSON and `.npy` bodies, batches 64/1k/20k, 1/8/32 concurrent clients.
+
+Results go to benchmarks/out/serving.json (rendered into docs/PERFORMANCE.md by
+benchmarks/report.py).
+
+    python benchmarks/serving.py            # every cell, ~4 min on 2 cores once the model exists
+    python benchmarks/serving.py --quick    # a tiny model, fewer cells: a smoke run
 """
 
 from __future__ import annotations
 
 import argparse
-import os
+import json
 import statistics
 import sys
-import tempfile
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+from edges import RESOLUTION, planner_edges, pybullet_edge, request
 from local_service import running_service
+from report import machine
 
 from deepcollide_core.pipeline import run_training
+from deepcollide_core.predictor import Predictor
 from deepcollide_core.registry import Registry
-from deepcollide_core.sampling import uniform
 from deepcollide_core.simulation import CollisionWorld
-from deepcollide_core.spec import TrainingRequest, resolve_scene
 from service.client import DeepCollideClient
 
 OUT = Path(__file__).parent / "out"
-REQUEST = {
-    "scene": {"generate": {"robots": 3, "obstacles": 25, "seed": 0}},
-    "dataset": {"train": 2000, "test": 500, "seed": 0},
-    "model": {"kind": "deepcollide", "params": {"frequencies": 12, "epochs": 1}},
-}
 PYBULLET_ROWS = 2000
+SAFETY = 0.995
+Call = Callable[[DeepCollideClient], int]
+"""One request; returns how many items (configurations or edges) it answered."""
 
 
-def run_cell(
-    url: str, model_id: str, q: np.ndarray, concurrency: int, binary: bool, seconds: float
-) -> dict[str, float]:
-    """`concurrency` clients send `q` back to back for `seconds`; every answer is checked.
+def predict_call(model_id: str, q: np.ndarray, binary: bool) -> Call:
+    def call(client: DeepCollideClient) -> int:
+        answer = client.predict(model_id, q, binary=binary)
+        if answer.shape != (len(q),):
+            raise AssertionError(f"{answer.shape} answers for {len(q)} rows")
+        return len(q)
+
+    return call
+
+
+def segments_call(model_id: str, edges: np.ndarray, safety: float | None) -> Call:
+    def call(client: DeepCollideClient) -> int:
+        answer = client.check_segments(
+            model_id, edges, RESOLUTION, safety=safety, earliest=False, binary=True
+        )
+        if answer.free.shape != (len(edges),):
+            raise AssertionError(f"{answer.free.shape} answers for {len(edges)} edges")
+        return len(edges)
+
+    return call
+
+
+def run_cell(url: str, call: Call, concurrency: int, seconds: float) -> dict[str, float]:
+    """`concurrency` clients send `call` back to back for `seconds`; every answer is checked.
 
     Each client first sends one untimed request (connection, model load), then all start
     together; throughput is configurations answered over the timed wall-clock window.
     """
     latencies: list[float] = []
+    answered: list[int] = []
     lock = threading.Lock()
     window: dict[str, float] = {}
 
@@ -63,7 +92,7 @@ def run_cell(
     def client_loop() -> None:
         with DeepCollideClient(url, timeout=120) as client:
             try:
-                client.predict(model_id, q, binary=binary)
+                call(client)
                 start.wait()
             except Exception as error:  # a failed warm-up breaks the barrier for everyone
                 errors.append(error)
@@ -72,26 +101,24 @@ def run_cell(
             while time.perf_counter() < window["stop"]:
                 began = time.perf_counter()
                 try:
-                    answer = client.predict(model_id, q, binary=binary)
+                    items = call(client)
                 except Exception as error:  # reported after the cell
                     errors.append(error)
                     return
                 elapsed = time.perf_counter() - began
-                if answer.shape != (len(q),):
-                    errors.append(AssertionError(f"{answer.shape} answers for {len(q)} rows"))
-                    return
                 with lock:
                     latencies.append(elapsed)
+                    answered.append(items)
 
     threads = [threading.Thread(target=client_loop) for _ in range(concurrency)]
     for thread in threads:
         thread.start()
     for thread in threads:
         thread.join()
-    wall = time.perf_counter() - window["began"]
     if errors or not latencies:
         raise RuntimeError(f"{len(errors)} client errors, first: {errors[:1]!r}")
-    configs = len(latencies) * len(q)
+    wall = time.perf_counter() - window["began"]
+    configs = sum(answered)
     ordered = sorted(latencies)
     return {
         "requests": len(latencies),
@@ -102,56 +129,80 @@ def run_cell(
     }
 
 
+def cell_row(
+    route: str, body: str, batch: int, clients: int, cell: dict[str, float]
+) -> dict[str, Any]:
+    return {"route": route, "body": body, "batch": batch, "clients": clients, **cell}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--batches", type=int, nargs="+", default=[1, 64, 1000, 20000])
+    parser.add_argument("--batches", type=int, nargs="+", default=[64, 1000, 20000])
     parser.add_argument("--concurrency", type=int, nargs="+", default=[1, 8, 32])
     parser.add_argument("--seconds", type=float, default=3.0, help="per cell")
     parser.add_argument("--quick", action="store_true")
     args = parser.parse_args(argv)
     if args.quick:
         args.batches, args.concurrency, args.seconds = [64, 1000], [1, 8], 1.5
-    request = TrainingRequest.model_validate(REQUEST)
-    root = Path(tempfile.mkdtemp(prefix="deepcollide-serving-"))
-    print("training the 21-DoF network (1 epoch: speed does not depend on accuracy) ...")
-    model_id = run_training(request, Registry(root))
-    manifest = Registry(root).get_manifest(model_id)
-    lower = np.asarray(manifest.joint_limits.lower)
-    upper = np.asarray(manifest.joint_limits.upper)
+    root = OUT / ("registry-quick" if args.quick else "registry")
+    model_id = run_training(request(args.quick, None), Registry(root))
+    predictor = Predictor.load(Registry(root), model_id)
+    assert predictor.scene is not None
     rng = np.random.default_rng(7)
-    with CollisionWorld(resolve_scene(request.scene)) as world:
-        pybullet_us = world.seconds_per_configuration(uniform(rng, lower, upper, PYBULLET_ROWS))
-    pybullet_us *= 1e6
+    with CollisionWorld(predictor.scene) as world:
+        exact_rows = rng.uniform(predictor.lower, predictor.upper, (PYBULLET_ROWS, predictor.dof))
+        pybullet_us = world.seconds_per_configuration(exact_rows) * 1e6
+        edges = planner_edges(world, predictor, 200, seed=3)
+        began = time.perf_counter()
+        for edge in edges:
+            pybullet_edge(world, edge)
+        pybullet_edge_us = (time.perf_counter() - began) / len(edges) * 1e6
+    safety = None if args.quick else SAFETY  # the quick model's calibration certifies none
+    one = rng.uniform(predictor.lower, predictor.upper, (1, predictor.dof))
+    latency = [
+        ("/predict", "json", predict_call(model_id, one, False), pybullet_us),
+        ("/predict", "npy", predict_call(model_id, one, True), pybullet_us),
+        ("/predict/segments", "npy", segments_call(model_id, edges[:1], safety), pybullet_edge_us),
+    ]
     rows = []
     with running_service(root, quiet=True) as url:
+        for route, body, call, exact_us in latency:
+            cell = run_cell(url, call, 1, args.seconds)
+            rows.append(cell_row(route, body, 1, 1, cell) | {"pybullet_us": exact_us})
+            print(f"{route} {body} batch 1: p50 {cell['p50_ms']:.3f} ms", flush=True)
         for binary in (False, True):
             for batch in args.batches:
-                q = uniform(rng, lower, upper, batch)
+                q = rng.uniform(predictor.lower, predictor.upper, (batch, predictor.dof))
                 for concurrency in args.concurrency:
-                    cell = run_cell(url, model_id, q, concurrency, binary, args.seconds)
-                    rows.append((("npy" if binary else "json"), batch, concurrency, cell))
+                    cell = run_cell(
+                        url, predict_call(model_id, q, binary), concurrency, args.seconds
+                    )
+                    body = "npy" if binary else "json"
+                    rows.append(cell_row("/predict", body, batch, concurrency, cell))
                     print(
-                        f"{rows[-1][0]:>4} batch {batch:>6} × {concurrency:>2} clients: "
+                        f"{body:>4} batch {batch:>6} × {concurrency:>2} clients: "
                         f"{cell['us_per_config']:8.2f} µs/config, p50 {cell['p50_ms']:.1f} ms",
                         flush=True,
                     )
-    lines = [
-        "| body | batch | clients | requests | configs/s | µs/config | p50 ms | p99 ms | "
-        "PyBullet µs/config | speed-up vs PyBullet |",
-        "|---|---|---|---|---|---|---|---|---|---|",
-    ]
-    for body, batch, concurrency, cell in rows:
-        lines.append(
-            f"| {body} | {batch} | {concurrency} | {cell['requests']} | "
-            f"{cell['configs_per_s']:.0f} | {cell['us_per_config']:.2f} | {cell['p50_ms']:.1f} | "
-            f"{cell['p99_ms']:.1f} | {pybullet_us:.0f} | "
-            f"{pybullet_us / cell['us_per_config']:.1f}× |"
-        )
-    text = "\n".join(lines)
-    print(f"\n{os.cpu_count()} CPU cores, model {model_id} (21 DoF, |L| = 12, hidden 256)\n")
-    print(text)
+    results = {
+        "command": "python benchmarks/serving.py" + (" --quick" if args.quick else ""),
+        "machine": machine(),
+        "model": f"{model_id} (deepcollide-links, 30k labels, seed-0 21-DoF scene)",
+        "pybullet_us_per_config": pybullet_us,
+        "pybullet_us_per_edge": pybullet_edge_us,
+        "seconds_per_cell": args.seconds,
+        "cells": rows,
+    }
     OUT.mkdir(exist_ok=True)
-    (OUT / "serving.md").write_text(text + "\n")
+    out = OUT / ("serving-quick.json" if args.quick else "serving.json")
+    out.write_text(json.dumps(results, indent=1))
+    for row in rows:
+        exact = row.get("pybullet_us", pybullet_us)
+        print(
+            f"{row['route']:>18} {row['body']:>4} batch {row['batch']:>6} × {row['clients']:>2}: "
+            f"p50 {row['p50_ms']:.3f} ms, p99 {row['p99_ms']:.3f} ms, "
+            f"{row['us_per_config']:.2f} µs/item, ×{exact / row['us_per_config']:.1f} PyBullet"
+        )
     return 0
 
 

@@ -96,7 +96,8 @@ class EdgeMotionValidator(ob.MotionValidator):
         dof = self.checker.dof
         start, end = vector(s1, dof), vector(s2, dof)
         self.motions += 1
-        hit = self.checker.first_collision(start, end)
+        # Only a caller that wants the last valid state needs the earliest collision.
+        hit = self.checker.first_collision(start, end, earliest=last_valid is not None)
         if hit is None:
             return True
         self.invalid += 1

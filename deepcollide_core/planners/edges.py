@@ -56,9 +56,12 @@ class EdgeChecker(ABC):
         return len(self.lower)
 
     @abstractmethod
-    def first_collision(self, start: np.ndarray, end: np.ndarray) -> float | None:
+    def first_collision(
+        self, start: np.ndarray, end: np.ndarray, earliest: bool = True
+    ) -> float | None:
         """The fraction (0..1) along start → end of its first colliding point, or None when
-        every point is free."""
+        every point is free; with `earliest=False`, of any colliding point (a checker may stop
+        at the first it meets: all a "free?" question needs)."""
 
     def is_free(self, q: np.ndarray) -> bool:
         """Whether configuration `q` (dof,) is free: a zero-length edge."""
@@ -94,13 +97,16 @@ class ModelEdges(EdgeChecker):
         self.safety = safety
         self.verify = verify
 
-    def first_collision(self, start: np.ndarray, end: np.ndarray) -> float | None:
+    def first_collision(
+        self, start: np.ndarray, end: np.ndarray, earliest: bool = True
+    ) -> float | None:
         answer = self.predictor.check_segments(
             np.stack([start, end])[None],
             self.resolution,
             threshold=self.threshold,
             safety=self.safety,
             verify=self.verify,
+            earliest=earliest,
         )
         self.configurations += answer.configurations
         self.verified += answer.verified
@@ -115,7 +121,9 @@ class ExactEdges(EdgeChecker):
         """The index of the first colliding row of `q` (n, dof), checked in order and stopping
         there; None when every row is free."""
 
-    def first_collision(self, start: np.ndarray, end: np.ndarray) -> float | None:
+    def first_collision(
+        self, start: np.ndarray, end: np.ndarray, earliest: bool = True
+    ) -> float | None:
         points = interpolate(np.stack([start, end])[None], self.resolution, sys.maxsize)
         hit = self.first_hit(points.q)
         return None if hit is None else float(points.fraction[hit])

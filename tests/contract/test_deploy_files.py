@@ -357,6 +357,7 @@ def test_scripts_the_makefile_runs_exist() -> None:
         "benchmarks/headline.py",
         "benchmarks/beyond.py",
         "benchmarks/serving.py",
+        "benchmarks/edges.py",
         "benchmarks/report.py",
     }
     for script in scripts:
