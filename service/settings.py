@@ -77,6 +77,10 @@ class ServiceSettings(BaseSettings):
     (the demo) turn it off."""
     graceful_shutdown_s: int = Field(default=10, ge=1, le=300)
     """How long uvicorn lets in-flight requests finish after SIGTERM."""
+    keep_alive_s: int = Field(default=5, ge=1, le=3600)
+    """How long uvicorn keeps an idle client connection open (its default, 5 s): a planner that
+    pauses longer between calls reconnects, and one whose idle connection is closed as it sends
+    sees "server disconnected"."""
     device: Device = "cpu"
     """Device for predictions that do not name one."""
     api_key: SecretStr | None = None

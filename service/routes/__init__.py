@@ -1,7 +1,10 @@
-"""The HTTP routes, one module per resource; `ROUTERS` is what the app mounts, in order."""
+"""The HTTP routes, one module per resource; `ROUTERS` is what the app mounts, in order.
+
+Starlette matches a request against the routes in order, so the predict routes (the hot path)
+come first."""
 
 from service.routes import datasets, jobs, models, ops, predict, scenes, sweeps
 
 __all__ = ["ROUTERS"]
 
-ROUTERS = tuple(module.router for module in (scenes, datasets, jobs, models, predict, ops, sweeps))
+ROUTERS = tuple(module.router for module in (predict, scenes, datasets, jobs, models, ops, sweeps))

@@ -21,7 +21,7 @@ from typing import Any, Generic, Literal, TypeVar, cast
 
 import anyio.to_thread
 import numpy as np
-from fastapi import APIRouter, HTTPException, Request
+from fastapi import APIRouter, HTTPException, Request, Response
 from pydantic import BaseModel, ValidationError
 
 from deepcollide_core.errors import InvalidInput
@@ -66,6 +66,13 @@ class Parsed(Generic[Options]):
     """"body" (JSON) or "query" (`.npy`): the `loc` prefix of the options' errors."""
     small: bool
     """At most `INLINE_BODY_BYTES`: its decoding and validation ran on the event loop."""
+
+
+def encoded(answer: BaseModel) -> Response:
+    """`answer` as its JSON response, encoded by pydantic at once: returned as a model, FastAPI
+    would validate it against the route's `response_model` again and encode it in Python (a
+    tenth of a batch-1 request's server time). The `response_model` still documents it."""
+    return Response(answer.model_dump_json(), media_type=JSON_MEDIA_TYPE)
 
 
 async def run_sized(small: bool, fn: Callable[..., Result], *args: Any) -> Result:
@@ -231,7 +238,7 @@ def _openapi(body: type[BaseModel], options: type[BaseModel], npy: str) -> dict[
     openapi_extra=_openapi(PredictRequest, PredictOptions, "(n, dof)"),
     responses=error_responses(404, 409, 415, 422, 503),
 )
-async def predict(request: Request) -> PredictResponse:
+async def predict(request: Request) -> Response:
     """Collision flags for a batch of configurations (radians, robot-major); with
     `return_gradient` (JSON only) also d(collision logit)/dq per configuration."""
     started = time.perf_counter()
@@ -264,16 +271,18 @@ async def predict(request: Request) -> PredictResponse:
     state.metrics.observe_request(
         options.model_id, device, len(q), result.queue_wait_s, latency_s, verified
     )
-    return PredictResponse(
-        model_id=options.model_id,
-        device=cast(Literal["cpu", "cuda"], device),
-        collision=answer.collision.tolist(),
-        probability=answer.probability.tolist() if options.return_probabilities else None,
-        threshold=threshold,
-        verified=verified,
-        latency_ms=round(latency_s * 1e3, 4),
-        gradient=slopes,
-        uncertified_terms=_uncertified(predictor, options.safety),
+    return encoded(
+        PredictResponse(
+            model_id=options.model_id,
+            device=cast(Literal["cpu", "cuda"], device),
+            collision=answer.collision.tolist(),
+            probability=answer.probability.tolist() if options.return_probabilities else None,
+            threshold=threshold,
+            verified=verified,
+            latency_ms=round(latency_s * 1e3, 4),
+            gradient=slopes,
+            uncertified_terms=_uncertified(predictor, options.safety),
+        )
     )
 
 
@@ -283,7 +292,7 @@ async def predict(request: Request) -> PredictResponse:
     openapi_extra=_openapi(SegmentsRequest, SegmentOptions, "(m, 2, dof)"),
     responses=error_responses(404, 409, 415, 422, 503),
 )
-async def predict_segments(request: Request) -> SegmentsResponse:
+async def predict_segments(request: Request) -> Response:
     """Edge checks for planners: each straight segment [q_start, q_end] is sampled at most
     `resolution` rad apart per joint (endpoints included) and every point answered in one
     batch; a segment is free iff all its points are."""
@@ -325,14 +334,16 @@ async def predict_segments(request: Request) -> SegmentsResponse:
     state.metrics.observe_request(
         options.model_id, device, answer.configurations, 0.0, latency_s, answer.verified
     )
-    return SegmentsResponse(
-        model_id=options.model_id,
-        device=cast(Literal["cpu", "cuda"], device),
-        free=answer.free.tolist(),
-        first_collision=answer.first_collision,
-        configurations=answer.configurations,
-        verified=answer.verified,
-        threshold=answer.threshold,
-        latency_ms=round(latency_s * 1e3, 4),
-        uncertified_terms=_uncertified(predictor, options.safety),
+    return encoded(
+        SegmentsResponse(
+            model_id=options.model_id,
+            device=cast(Literal["cpu", "cuda"], device),
+            free=answer.free.tolist(),
+            first_collision=answer.first_collision,
+            configurations=answer.configurations,
+            verified=answer.verified,
+            threshold=answer.threshold,
+            latency_ms=round(latency_s * 1e3, 4),
+            uncertified_terms=_uncertified(predictor, options.safety),
+        )
     )

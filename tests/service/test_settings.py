@@ -92,3 +92,22 @@ def test_python_m_service_refuses_to_start_with_a_placeholder_key(tmp_path: Path
     assert result.returncode != 0
     assert "placeholder" in result.stderr
     assert "changeme" not in result.stderr.replace("DEEPCOLLIDE_API_KEY", "")
+
+
+def test_python_m_service_hands_uvicorn_its_timeouts(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    """`python -m service` passes the keep-alive and graceful-shutdown settings to uvicorn."""
+    import uvicorn
+
+    from service import __main__ as entry
+
+    passed: dict[str, object] = {}
+    monkeypatch.setattr(uvicorn, "run", lambda app, **options: passed.update(options))
+    monkeypatch.setenv("DEEPCOLLIDE_REGISTRY", str(tmp_path))
+    monkeypatch.setenv("DEEPCOLLIDE_KEEP_ALIVE_S", "42")
+    monkeypatch.setenv("DEEPCOLLIDE_GRACEFUL_SHUTDOWN_S", "7")
+    entry.main()
+    assert passed["timeout_keep_alive"] == 42
+    assert passed["timeout_graceful_shutdown"] == 7
+    assert ServiceSettings().keep_alive_s == 42
