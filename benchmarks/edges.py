@@ -16,11 +16,16 @@ kind (`deepcollide-links`, trained here once and kept in benchmarks/out/registry
 - `predict_proba` at batch 1, 20 and 5 000, per configuration, against PyBullet one
   configuration at a time on the same rows.
 
-Every ratio is PyBullet's time over ours in the same run. Results go to
-benchmarks/out/edges.json too.
+With `--widths 128 64` the same row is trained with narrower pair networks and every width is
+timed in the same run, with its test-split accuracy and its TPR/TNR at the certified safety
+level (its manifest): the trade between the networks' arithmetic and the free space kept.
 
-    python benchmarks/edges.py            # ~6 min on 2 cores (training ~5 min the first time)
-    python benchmarks/edges.py --quick    # a smoke run: a tiny model, 64 edges
+Every ratio is PyBullet's time over ours in the same run. Results go to
+benchmarks/out/edges.json (rendered into docs/PERFORMANCE.md by benchmarks/report.py).
+
+    python benchmarks/edges.py                  # ~6 min on 2 cores (training ~5 min the first time)
+    python benchmarks/edges.py --widths 128 64  # + ~4 min a width
+    python benchmarks/edges.py --quick          # a smoke run: a tiny model, 64 edges
 """
 
 from __future__ import annotations
@@ -28,6 +33,7 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
+import sys
 import time
 from collections.abc import Callable
 from functools import partial
@@ -44,22 +50,26 @@ from deepcollide_core.predictor import Predictor
 from deepcollide_core.registry import Registry
 from deepcollide_core.segments import interpolate
 from deepcollide_core.simulation import CollisionWorld
-from deepcollide_core.spec import TrainingRequest
+from deepcollide_core.spec import LinksParams, TrainingRequest
 
 OUT = Path(__file__).parent / "out"
+SAFETY = 0.995
+DEFAULT_HIDDEN: int = LinksParams.model_fields["hidden"].default
+"""The links kind's default pair-network width."""
 EDGE_RAD = 1.5
 RESOLUTION = 0.05
 
 
 def request(quick: bool, hidden: int | None) -> TrainingRequest:
-    """precision.py's 30k row on seed 0 (`hidden`: its narrower variant), or a tiny one-epoch
-    model for a smoke run."""
+    """precision.py's 30k row on seed 0 (`hidden`: its variant with pair networks that wide),
+    or a tiny one-epoch model for a smoke run."""
     if quick:
+        params: dict[str, Any] = {"epochs": 1} | ({} if hidden is None else {"hidden": hidden})
         return TrainingRequest.model_validate(
             {
                 "scene": {"generate": {"robots": 3, "obstacles": 25, "seed": 0}},
                 "dataset": {"train": 3_000, "test": 500, "calibration": 2_000, "seed": 0},
-                "model": {"kind": "deepcollide-links", "params": {"epochs": 1}},
+                "model": {"kind": "deepcollide-links", "params": params},
             }
         )
     suffix = "" if hidden is None else f", hidden {hidden}"
@@ -169,30 +179,67 @@ def table(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def quality(registry: Registry, model_id: str) -> dict[str, Any]:
+    """The model's test-split accuracy and its TPR/TNR at the certified safety level (its
+    manifest: evaluated at training, on the 5 000 test rows)."""
+    evaluation = registry.get_manifest(model_id).evaluation.model_dump()
+    point = next(p for p in evaluation["operating_points"] if p["target_tpr"] == SAFETY)
+    test = point.get("test") or {}
+    return {"accuracy": evaluation["accuracy"], "tpr_at_safety": test.get("tpr")} | {
+        "tnr_at_safety": test.get("tnr")
+    }
+
+
+def measure(
+    registry: Registry, model_id: str, world: CollisionWorld, edges: np.ndarray
+) -> list[dict[str, Any]]:
+    predictor = Predictor.load(registry, model_id)
+    rows = edge_rows(predictor, world, edges)
+    return rows + batch_rows(predictor, world) + [rejected_row(predictor, world, edges)]
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="tiny model, 64 edges")
     parser.add_argument("--edges", type=int, default=300)
-    parser.add_argument("--hidden", type=int, help="the 30k row with pair networks this wide")
+    parser.add_argument(
+        "--widths",
+        type=int,
+        nargs="*",
+        default=[],
+        help="also the same row with pair networks this wide (the default is 256), timed in "
+        "the same run: the width trade",
+    )
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     registry = Registry(OUT / ("registry-quick" if args.quick else "registry"))
-    model_id = run_training(request(args.quick, args.hidden), registry)
+    model_id = run_training(request(args.quick, None), registry)
+    wider = {width: run_training(request(args.quick, width), registry) for width in args.widths}
     predictor = Predictor.load(registry, model_id)
     assert predictor.scene is not None
     with CollisionWorld(predictor.scene) as world:
         edges = planner_edges(world, predictor, 64 if args.quick else args.edges, seed=0)
-        rows = edge_rows(predictor, world, edges)
-        rows += batch_rows(predictor, world) + [rejected_row(predictor, world, edges)]
+        rows = measure(registry, model_id, world, edges)
+        widths: list[dict[str, Any]] = [
+            {"hidden": DEFAULT_HIDDEN, "model_id": model_id, "rows": rows}
+        ]
+        for width, other in wider.items():
+            widths.append({"hidden": width, "model_id": other})
+            widths[-1]["rows"] = measure(registry, other, world, edges)
+    for entry in widths:
+        entry |= quality(registry, entry["model_id"])
     print(f"model {model_id}, {len(edges)} edges, one thread, CPU: {machine()['cpu']}")
     print(table(rows))
+    for entry in widths[1:]:
+        print(f"\nhidden {entry['hidden']} ({entry['model_id']}):")
+        print(table(entry["rows"]))
     out = OUT / ("edges-quick.json" if args.quick else "edges.json")
     out.parent.mkdir(parents=True, exist_ok=True)
-    command = "python benchmarks/edges.py" + (" --quick" if args.quick else "")
-    if args.hidden:
-        command += f" --hidden {args.hidden}"
+    command = " ".join(
+        ["python benchmarks/edges.py", *(argv if argv is not None else sys.argv[1:])]
+    )
     results = {"command": command, "machine": machine(), "model_id": model_id}
-    results |= {"edges": len(edges), "rows": rows}
+    results |= {"edges": len(edges), "rows": rows, "widths": widths}
     out.write_text(json.dumps(results, indent=1))
     return 0
 

@@ -12,6 +12,7 @@ wrote the file, the machine, the batch sizes and the file itself:
 | `scaling` | `precision.json` (its `results.scaling`) | `benchmarks/precision.py --obstacles …` |
 | `serving` | `serving.json` | `benchmarks/serving.py` |
 | `edges` | `edges.json` | `benchmarks/edges.py` |
+| `widths` | `edges.json` (its `widths`) | `benchmarks/edges.py --widths 128 64` |
 
 A region whose file is missing is left as it is (and named on stderr), so `make bench` can run
 a subset. The files a table was rendered from are copied to `--keep` (docs/results/bench by
@@ -93,6 +94,11 @@ def describe_machine(info: Any) -> str:
 def number(value: float, digits: int = 1) -> str:
     """`12 345.6`: thousands apart by a space, as the docs write them."""
     return f"{value:,.{digits}f}".replace(",", " ")
+
+
+def milliseconds(value: float) -> str:
+    """Latencies: two decimals below 10 ms, where a batch-1 answer lives."""
+    return number(value, 2 if value < 10 else 1)
 
 
 def batch_label(batch: int) -> str:
@@ -405,8 +411,8 @@ def render_serving(data: dict[str, Any], path: Path) -> str:
             str(cell["requests"]),
             number(cell["configs_per_s"], 0),
             number(cell["us_per_config"], 2),
-            number(cell["p50_ms"]),
-            number(cell["p99_ms"]),
+            milliseconds(cell["p50_ms"]),
+            milliseconds(cell["p99_ms"]),
             f"{cell.get('pybullet_us', pybullet) / cell['us_per_config']:.1f}×",
         ]
         for cell in data["cells"]
@@ -420,6 +426,9 @@ def render_serving(data: dict[str, Any], path: Path) -> str:
     )
     if "pybullet_us_per_edge" in data:
         details += f" and {data['pybullet_us_per_edge']:.0f} µs per edge with early exit"
+    if data.get("in_process_ms"):
+        inside = ", ".join(f"{name} {ms:.2f} ms" for name, ms in data["in_process_ms"].items())
+        details += f"; the whole app called in process (no socket, no client), batch 1: {inside}"
     return "\n".join([*table(header, rows), "", provenance(data, path, details)])
 
 
@@ -446,6 +455,37 @@ def render_edges(data: dict[str, Any], path: Path) -> str:
     return "\n".join([*table(header, rows), "", provenance(data, path, details)])
 
 
+WIDTH_CALLS = (
+    ("one edge, free?, safety 0.995", "one edge free? at safety 0.995"),
+    ("64 edges per call, per edge, free?, safety 0.995", "64 edges a call, per edge"),
+    ("predict_proba, batch 1, per configuration", "batch 1"),
+    ("predict_proba, batch 5000, per configuration", "batch 5 000, per config"),
+)
+"""(edges.py row, column) of the width trade: the calls whose time the networks' width sets."""
+
+
+def render_widths(data: dict[str, Any], path: Path) -> str:
+    """The pair networks' width against accuracy, certified TNR and a planner's calls, every
+    width timed in one run (edges.py --widths)."""
+    widths = data.get("widths") or []
+    header = ["pair-network width", "accuracy %", "TPR / TNR % at certified 99.5 %"]
+    header += [f"{label} µs (× PyBullet)" for _, label in WIDTH_CALLS]
+    rows = []
+    for entry in widths:
+        timed = {row["call"]: row for row in entry["rows"]}
+        cells = [str(entry["hidden"]), number(100 * entry["accuracy"], 2)]
+        if entry.get("tnr_at_safety") is None:
+            cells.append("not certified")
+        else:
+            cells.append(f"{100 * entry['tpr_at_safety']:.2f} / {100 * entry['tnr_at_safety']:.1f}")
+        for call, _ in WIDTH_CALLS:
+            row = timed.get(call)
+            cells.append("–" if row is None else f"{number(row['ours_us'])} (×{row['ratio']:.1f})")
+        rows.append(cells)
+    details = "seed-0 21-DoF scene, 30k labels, test split of 5 000 rows, one thread"
+    return "\n".join([*table(header, rows), "", provenance(data, path, details)])
+
+
 Renderer = Callable[[dict[str, Any], Path], str]
 SECTIONS: dict[str, tuple[str, Renderer]] = {
     "latency": ("latency.json", render_latency),
@@ -454,6 +494,7 @@ SECTIONS: dict[str, tuple[str, Renderer]] = {
     "scaling": ("precision.json", render_scaling),
     "serving": ("serving.json", render_serving),
     "edges": ("edges.json", render_edges),
+    "widths": ("edges.json", render_widths),
 }
 """Region name → (results file, renderer)."""
 

@@ -22,12 +22,16 @@ benchmarks/report.py).
 from __future__ import annotations
 
 import argparse
+import asyncio
+import io
 import json
+import os
 import statistics
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, MutableMapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -40,11 +44,14 @@ from deepcollide_core.pipeline import run_training
 from deepcollide_core.predictor import Predictor
 from deepcollide_core.registry import Registry
 from deepcollide_core.simulation import CollisionWorld
+from service.app import create_app
 from service.client import DeepCollideClient
+from service.settings import ServiceSettings
 
 OUT = Path(__file__).parent / "out"
 PYBULLET_ROWS = 2000
 SAFETY = 0.995
+NPY = "application/x-npy"
 Call = Callable[[DeepCollideClient], int]
 """One request; returns how many items (configurations or edges) it answered."""
 
@@ -129,6 +136,77 @@ def run_cell(url: str, call: Call, concurrency: int, seconds: float) -> dict[str
     }
 
 
+@dataclass(frozen=True)
+class RawRequest:
+    """One HTTP request as bytes, for timing the app without a socket or a client."""
+
+    name: str
+    path: str
+    query: str
+    content_type: str
+    body: bytes
+
+
+def npy_bytes(array: np.ndarray) -> bytes:
+    buffer = io.BytesIO()
+    np.save(buffer, array, allow_pickle=False)
+    return buffer.getvalue()
+
+
+def in_process_ms(root: Path, requests: list[RawRequest], repeats: int = 2000) -> dict[str, float]:
+    """Median ms per request through the whole ASGI app (middlewares, routing, decoding, the
+    model, encoding) called directly on this event loop: the server's share of a round trip,
+    the rest being uvicorn, the socket and the client."""
+    app = create_app(ServiceSettings(registry=root, warm_models=0))  # warmed below, by the calls
+
+    async def call(raw: RawRequest) -> int:
+        headers = [(b"host", b"bench"), (b"content-type", raw.content_type.encode())]
+        headers.append((b"content-length", str(len(raw.body)).encode()))
+        scope = {
+            "type": "http",
+            "asgi": {"version": "3.0"},
+            "http_version": "1.1",
+            "method": "POST",
+            "scheme": "http",
+            "path": raw.path,
+            "raw_path": raw.path.encode(),
+            "query_string": raw.query.encode(),
+            "root_path": "",
+            "headers": headers,
+            "client": ("127.0.0.1", 1),
+            "server": ("127.0.0.1", 80),
+        }
+        messages = [{"type": "http.request", "body": raw.body, "more_body": False}]
+        status: list[int] = []
+
+        async def receive() -> dict[str, Any]:
+            return messages.pop() if messages else {"type": "http.disconnect"}
+
+        async def send(message: MutableMapping[str, Any]) -> None:
+            if message["type"] == "http.response.start":
+                status.append(message["status"])
+
+        await app(scope, receive, send)
+        return status[0]
+
+    async def run() -> dict[str, float]:
+        medians = {}
+        async with app.router.lifespan_context(app):
+            for raw in requests:
+                for _ in range(100):  # warm: the model loaded, the compiled pass entered
+                    if await call(raw) != 200:
+                        raise RuntimeError(f"{raw.name}: HTTP error in process")
+                seconds = []
+                for _ in range(repeats):
+                    began = time.perf_counter()
+                    await call(raw)
+                    seconds.append(time.perf_counter() - began)
+                medians[raw.name] = statistics.median(seconds) * 1e3
+        return medians
+
+    return asyncio.run(run())
+
+
 def cell_row(
     route: str, body: str, batch: int, clients: int, cell: dict[str, float]
 ) -> dict[str, Any]:
@@ -139,11 +217,15 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--batches", type=int, nargs="+", default=[64, 1000, 20000])
     parser.add_argument("--concurrency", type=int, nargs="+", default=[1, 8, 32])
+    parser.add_argument("--bodies", nargs="+", choices=["json", "npy"], default=["json", "npy"])
     parser.add_argument("--seconds", type=float, default=3.0, help="per cell")
     parser.add_argument("--quick", action="store_true")
     args = parser.parse_args(argv)
     if args.quick:
         args.batches, args.concurrency, args.seconds = [64, 1000], [1, 8], 1.5
+    # A client that waits at the start barrier longer than uvicorn's 5 s keep-alive (32 clients
+    # of 20k-row JSON requests do) would find its connection closed as it sends.
+    os.environ.setdefault("DEEPCOLLIDE_KEEP_ALIVE_S", "120")
     root = OUT / ("registry-quick" if args.quick else "registry")
     model_id = run_training(request(args.quick, None), Registry(root))
     predictor = Predictor.load(Registry(root), model_id)
@@ -164,13 +246,32 @@ def main(argv: list[str] | None = None) -> int:
         ("/predict", "npy", predict_call(model_id, one, True), pybullet_us),
         ("/predict/segments", "npy", segments_call(model_id, edges[:1], safety), pybullet_edge_us),
     ]
+    segment_query = f"model_id={model_id}&resolution={RESOLUTION}&earliest=false"
+    if safety is not None:
+        segment_query += f"&safety={safety}"
+    raw = [
+        RawRequest(
+            "/predict json",
+            "/predict",
+            "",
+            "application/json",
+            json.dumps({"model_id": model_id, "configurations": one.tolist()}).encode(),
+        ),
+        RawRequest("/predict npy", "/predict", f"model_id={model_id}", NPY, npy_bytes(one)),
+        RawRequest(
+            "/predict/segments npy", "/predict/segments", segment_query, NPY, npy_bytes(edges[:1])
+        ),
+    ]
+    in_process = in_process_ms(root, raw)
+    for name, ms in in_process.items():
+        print(f"{name} batch 1 in process (no socket, no client): {ms:.3f} ms", flush=True)
     rows = []
     with running_service(root, quiet=True) as url:
         for route, body, call, exact_us in latency:
             cell = run_cell(url, call, 1, args.seconds)
             rows.append(cell_row(route, body, 1, 1, cell) | {"pybullet_us": exact_us})
             print(f"{route} {body} batch 1: p50 {cell['p50_ms']:.3f} ms", flush=True)
-        for binary in (False, True):
+        for binary in [body == "npy" for body in args.bodies]:
             for batch in args.batches:
                 q = rng.uniform(predictor.lower, predictor.upper, (batch, predictor.dof))
                 for concurrency in args.concurrency:
@@ -191,6 +292,7 @@ def main(argv: list[str] | None = None) -> int:
         "pybullet_us_per_config": pybullet_us,
         "pybullet_us_per_edge": pybullet_edge_us,
         "seconds_per_cell": args.seconds,
+        "in_process_ms": in_process,
         "cells": rows,
     }
     OUT.mkdir(exist_ok=True)
