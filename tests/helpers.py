@@ -8,6 +8,7 @@ it. Without Redis they skip locally and fail in CI (`CI=true`).
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import io
 import json
@@ -17,13 +18,14 @@ import socket
 import subprocess
 import sys
 import uuid
-from collections.abc import Iterator
+from collections.abc import AsyncIterator, Iterator
 from pathlib import Path
 from typing import Any, NamedTuple, NoReturn
 
 import httpx
 import numpy as np
 import pytest
+from fastapi import FastAPI
 from fastapi.testclient import TestClient
 from prometheus_client.parser import text_string_to_metric_families
 from redis import Redis
@@ -297,3 +299,20 @@ def run_worker(
     )
     assert process.returncode == 0, process.stderr
     return process
+
+
+async def held_body(body: bytes, release: asyncio.Event) -> AsyncIterator[bytes]:
+    """A request body that arrives once `release` is set: it holds its request inside the app
+    (counted in flight, reading its body) for as long as a test needs."""
+    await release.wait()
+    yield body
+
+
+@contextlib.asynccontextmanager
+async def asgi_client(app: FastAPI) -> AsyncIterator[httpx.AsyncClient]:
+    """An async httpx client on `app` through ASGI, inside the app's lifespan: requests that a
+    test can hold open and interleave on one event loop."""
+    async with app.router.lifespan_context(app):
+        transport = httpx.ASGITransport(app=app)
+        async with httpx.AsyncClient(transport=transport, base_url="http://test") as http:
+            yield http

@@ -144,14 +144,22 @@ def test_a_full_queue_is_refused_and_later_requests_succeed() -> None:
     assert recorder.sizes == [1, 1, 1, 1]
 
 
-def test_a_failing_pass_fails_only_its_own_batch() -> None:
-    calls: list[int] = []
+class FailsOnce:
+    """A forward pass whose first call raises (a device falling over) and whose later calls
+    score; `calls` holds each call's row count."""
 
-    def flaky(q: np.ndarray) -> np.ndarray:
-        calls.append(len(q))
-        if len(calls) == 1:
+    def __init__(self) -> None:
+        self.calls: list[int] = []
+
+    def __call__(self, q: np.ndarray) -> np.ndarray:
+        self.calls.append(len(q))
+        if len(self.calls) == 1:
             raise RuntimeError("device fell over")
         return score(q)
+
+
+def test_a_failing_pass_fails_only_its_own_batch() -> None:
+    flaky = FailsOnce()
 
     async def main(executor: ThreadPoolExecutor) -> None:
         batcher = MicroBatcher(
@@ -170,7 +178,7 @@ def test_a_failing_pass_fails_only_its_own_batch() -> None:
         await batcher.close()
 
     run(main)
-    assert calls == [4, 2]
+    assert flaky.calls == [4, 2]
 
 
 def test_close_finishes_queued_requests_then_refuses() -> None:
@@ -367,13 +375,7 @@ def test_inline_needs_the_caller_alone_a_small_request_and_an_idle_batcher() -> 
 
 
 def test_an_inline_failure_is_the_callers_and_the_batcher_goes_on() -> None:
-    calls: list[int] = []
-
-    def flaky(q: np.ndarray) -> np.ndarray:
-        calls.append(len(q))
-        if len(calls) == 1:
-            raise RuntimeError("device fell over")
-        return score(q)
+    flaky = FailsOnce()
 
     async def main(executor: ThreadPoolExecutor) -> None:
         batcher = MicroBatcher(
@@ -393,7 +395,7 @@ def test_an_inline_failure_is_the_callers_and_the_batcher_goes_on() -> None:
             await batcher.submit(rows(1, 0), alone=True)
 
     run(main)
-    assert calls == [2, 2]
+    assert flaky.calls == [2, 2]
 
 
 def test_a_request_alone_joins_a_batch_that_waits_for_company() -> None:

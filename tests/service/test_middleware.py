@@ -6,14 +6,15 @@ from __future__ import annotations
 import asyncio
 import json
 import time
-from collections.abc import AsyncIterator, Iterator
+from collections.abc import Iterator
 
-import httpx
 import numpy as np
 
 from service.app import create_app
 from tests.helpers import (
     TinyModel,
+    asgi_client,
+    held_body,
     npy,
     serve,
     settings_for,
@@ -69,32 +70,28 @@ def test_requests_past_the_concurrency_limit_are_503_at_once_probes_excepted(
     body = json.dumps({"model_id": model_id, "configurations": [[0.0] * 7]}).encode()
     release = asyncio.Event()
 
-    async def slow_body() -> AsyncIterator[bytes]:
-        await release.wait()
-        yield body
-
     async def main() -> None:
-        async with app.router.lifespan_context(app):
-            transport = httpx.ASGITransport(app=app)
-            async with httpx.AsyncClient(transport=transport, base_url="http://test") as http:
-                headers = {"content-type": "application/json"}
-                held = [
-                    asyncio.create_task(http.post("/predict", content=slow_body(), headers=headers))
-                    for _ in range(2)
-                ]
-                await asyncio.sleep(0.2)  # both are inside the app, reading their bodies
-                started = time.perf_counter()
-                refused = await http.post("/predict", content=body, headers=headers)
-                refused_s = time.perf_counter() - started
-                assert refused.status_code == 503
-                assert refused.headers["retry-after"] == "1"
-                assert "2 requests in progress" in refused.json()["detail"]
-                assert refused_s < 5.0  # answered, not queued behind the held requests
-                for probe in ("/healthz", "/readyz", "/metrics"):
-                    assert (await http.get(probe)).status_code == 200, probe
-                release.set()
-                assert [r.status_code for r in await asyncio.gather(*held)] == [200, 200]
-                again = await http.post("/predict", content=body, headers=headers)
-                assert again.status_code == 200
+        async with asgi_client(app) as http:
+            headers = {"content-type": "application/json"}
+            held = [
+                asyncio.create_task(
+                    http.post("/predict", content=held_body(body, release), headers=headers)
+                )
+                for _ in range(2)
+            ]
+            await asyncio.sleep(0.2)  # both are inside the app, reading their bodies
+            started = time.perf_counter()
+            refused = await http.post("/predict", content=body, headers=headers)
+            refused_s = time.perf_counter() - started
+            assert refused.status_code == 503
+            assert refused.headers["retry-after"] == "1"
+            assert "2 requests in progress" in refused.json()["detail"]
+            assert refused_s < 5.0  # answered, not queued behind the held requests
+            for probe in ("/healthz", "/readyz", "/metrics"):
+                assert (await http.get(probe)).status_code == 200, probe
+            release.set()
+            assert [r.status_code for r in await asyncio.gather(*held)] == [200, 200]
+            again = await http.post("/predict", content=body, headers=headers)
+            assert again.status_code == 200
 
     asyncio.run(main())

@@ -7,17 +7,25 @@ from __future__ import annotations
 import asyncio
 import json
 import threading
-from collections.abc import AsyncIterator, Callable
+from collections.abc import Callable
 from typing import Any
 
-import httpx
 import numpy as np
 import pytest
 
 from deepcollide_core.predictor import Predictor
 from deepcollide_core.segments import SegmentAnswer
 from service.app import create_app
-from tests.helpers import TinyModel, configurations, metric_sample, npy, serve, settings_for
+from tests.helpers import (
+    TinyModel,
+    asgi_client,
+    configurations,
+    held_body,
+    metric_sample,
+    npy,
+    serve,
+    settings_for,
+)
 
 NPY = "application/x-npy"
 COMPUTE_THREAD = "predict"
@@ -124,24 +132,18 @@ def test_a_request_beside_one_in_flight_goes_through_the_batcher(
     body = json.dumps({"model_id": model_id, "configurations": q.tolist()}).encode()
     release = asyncio.Event()
 
-    async def slow_body() -> AsyncIterator[bytes]:
-        await release.wait()
-        yield body
-
     async def main() -> None:
-        async with app.router.lifespan_context(app):
-            transport = httpx.ASGITransport(app=app)
-            async with httpx.AsyncClient(transport=transport, base_url="http://test") as http:
-                headers = {"content-type": "application/json"}
-                assert (await http.post("/predict", content=body, headers=headers)).is_success
-                held = asyncio.create_task(
-                    http.post("/predict", content=slow_body(), headers=headers)
-                )
-                await asyncio.sleep(0.2)  # inside the app, reading its body
-                beside = await http.post("/predict", content=body, headers=headers)
-                assert beside.status_code == 200, beside.text
-                release.set()
-                assert (await held).status_code == 200
+        async with asgi_client(app) as http:
+            headers = {"content-type": "application/json"}
+            assert (await http.post("/predict", content=body, headers=headers)).is_success
+            held = asyncio.create_task(
+                http.post("/predict", content=held_body(body, release), headers=headers)
+            )
+            await asyncio.sleep(0.2)  # inside the app, reading its body
+            beside = await http.post("/predict", content=body, headers=headers)
+            assert beside.status_code == 200, beside.text
+            release.set()
+            assert (await held).status_code == 200
 
     asyncio.run(main())
     alone, beside, held = compute_threads
