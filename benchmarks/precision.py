@@ -127,7 +127,7 @@ def more_rows_tprs(
     ]
     if threshold is None:
         return None, {}
-    prob = Predictor.load(registry, model_id).predict_proba(positives.q, safety=True)
+    prob = Predictor.load(registry, model_id).predict_proba(positives.q, margined=True)
     caught = prob >= threshold
     terms = {
         name: {"positives": int(column.sum()), "tpr": float(caught[column == 1].mean())}
@@ -151,13 +151,13 @@ def over_all_positives(registry: Registry, model_id: str) -> dict[str, float | N
         test = lab.rows(Rows.of(dataset, "test", 0, dataset.test))
     predictor = Predictor.load(registry, model_id)
     _, calibration = calibration_parts(predictor.model, split)
-    scores = predictor.predict_proba(calibration.q, safety=True)
+    scores = predictor.predict_proba(calibration.q, margined=True)
     names = calibration.term_names
     point = certify(scores, calibration.y, calibration.terms, names, SAFETY)
     threshold = point["threshold"]
     if threshold is None:
         return {"tnr_over_all": None, "tpr_over_all": None, "min_term_tpr_over_all": None}
-    test_scores = predictor.predict_proba(test.q, safety=True)
+    test_scores = predictor.predict_proba(test.q, margined=True)
     at = rates(test_scores, test.y, threshold)
     per_term = term_scores(test_scores, test.terms)
     terms = [collides(own, threshold).mean() for own in per_term if len(own)]

@@ -185,15 +185,17 @@ class Predictor:
             )
         return array.astype(np.float32)
 
-    def predict_proba(self, q: Any, *, validated: bool = False, safety: bool = False) -> np.ndarray:
-        """P(collision) (n,) float32 for each row of `q`, in one forward pass; with `safety`,
-        as the certified safety levels answer (a links model less its term margins).
+    def predict_proba(
+        self, q: Any, *, validated: bool = False, margined: bool = False
+    ) -> np.ndarray:
+        """P(collision) (n,) float32 for each row of `q`, in one forward pass; `margined`: as
+        the certified safety levels answer (a links model less its term margins).
 
         `validated=True` skips `validate` for rows that went through it already (the
         service's micro-batches, stacked from requests validated one by one).
         """
         rows = np.asarray(q, dtype=np.float32) if validated else self.validate(q)
-        module = self.safety_module if safety else self.module
+        module = self.safety_module if margined else self.module
         if self.device == "cpu" and isinstance(module, FastLinks) and module.compiled is not None:
             return module.probability(rows)  # the compiled pass, numpy in and out
         return model_probabilities(module, rows, device=self.device, batch_size=None)
@@ -257,7 +259,7 @@ class Predictor:
                 return self._walked(array, steps, walk, cut, earliest, uncertified)
         points = interpolate(array, resolution, max_points)
         q = points.q.astype(np.float32)
-        probability = self.predict_proba(q, validated=True, safety=safety is not None)
+        probability = self.predict_proba(q, validated=True, margined=safety is not None)
         answer = self.decide(q, probability, cut, verify)
         free, first = summarise(points, answer.collision)
         return SegmentAnswer(free, first, len(q), int(answer.verified.sum()), cut, uncertified)

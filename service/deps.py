@@ -59,15 +59,15 @@ class ServiceState:
     read_key_digest: bytes | None = None
     """Set when reads need a key too (`read_api_key`); the admin key also opens them."""
 
-    def batcher(self, predictor: Predictor, safety: bool = False) -> MicroBatcher:
+    def batcher(self, predictor: Predictor, margined: bool = False) -> MicroBatcher:
         """The micro-batcher bound to `predictor`: its batches run `predictor.predict_proba`,
-        as the safety levels answer with `safety` (requests naming one)."""
-        key = (predictor.model_id, predictor.device, safety)
+        `margined` as the safety levels answer (for requests naming one)."""
+        key = (predictor.model_id, predictor.device, margined)
         settings = self.settings
 
         def create() -> MicroBatcher:
             return MicroBatcher(
-                partial(predictor.predict_proba, validated=True, safety=safety),
+                partial(predictor.predict_proba, validated=True, margined=margined),
                 executor=self.executor,
                 max_batch_configurations=settings.micro_batch_max_configurations,
                 max_wait_s=settings.max_wait_ms / 1e3,

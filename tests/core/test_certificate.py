@@ -90,7 +90,7 @@ def test_margins_and_bounds_come_from_disjoint_rows_scored_as_served(
     record = evaluation.certification or {}
     assert record["fit"]["rows"] == len(fit) and record["certify"]["rows"] == len(certify)
     assert record["dtype"] == "float32" and record["bound_confidence"] == bound_confidence(3)
-    served = predictor.predict_proba(certify.q, safety=True)
+    served = predictor.predict_proba(certify.q, margined=True)
     names = predictor.manifest.term_names
     for target in TARGETS:
         stored = next(p for p in evaluation.operating_points if p.target_tpr == target)
@@ -114,7 +114,7 @@ def test_the_stored_levels_hold_on_fresh_configurations(
     target overall and every certified term's target, on 60 000 fresh labels."""
     for target in TARGETS:
         threshold = predictor.threshold_for(target, None)
-        collision = predictor.predict_proba(fresh.q, safety=True) >= threshold
+        collision = predictor.predict_proba(fresh.q, margined=True) >= threshold
         assert collision[fresh.y == 1].mean() >= target
         uncertified = predictor.uncertified_terms(target)
         for t, name in enumerate(fresh.term_names):
@@ -127,7 +127,7 @@ def test_the_joint_statement_holds_on_fresh_resamples(predictor: Predictor, fres
     none of these are): over 60 certify-sized draws from one half of the fresh rows, the
     share whose certificate fails on the other half — the overall TPR, or any certified
     term's, below the bound it stored — is at most 5 % (+ sampling slack)."""
-    prob = predictor.predict_proba(fresh.q, safety=True)
+    prob = predictor.predict_proba(fresh.q, margined=True)
     half = len(fresh) // 2
     held_prob, held_y, held_terms = prob[half:], fresh.y[half:], fresh.terms[half:]
     size = predictor.manifest.request.dataset.calibration // 2  # a certify half
@@ -161,7 +161,7 @@ def test_the_planner_edge_bounds_hold_on_fresh_planner_edges(
     assert record["rows"] == int((_split(predictor).y == 0).sum())
     assert predictor.scene is not None
     points = planner_points(predictor.manifest.request, predictor.scene, fresh.rows(slice(20_000)))
-    prob = predictor.predict_proba(points.q, safety=True)
+    prob = predictor.predict_proba(points.q, margined=True)
     for target in TARGETS:
         stored = next(p for p in evaluation.operating_points if p.target_tpr == target)
         assert stored.threshold is not None

@@ -64,7 +64,7 @@ def test_the_validators_answer_what_the_predictor_answers(
     np.testing.assert_array_equal(motion, expected.free)
     q = segments[:, 0].astype(np.float32)
     cut = tiny_predictor.threshold_for(options.get("safety"), options.get("threshold"))
-    probability = tiny_predictor.predict_proba(q, safety="safety" in options)
+    probability = tiny_predictor.predict_proba(q, margined="safety" in options)
     answer = tiny_predictor.decide(q, probability, cut, options.get("verify", False))
     valid = [si.isValid(state(si, row)) for row in segments[:, 0]]
     np.testing.assert_array_equal(valid, ~answer.collision)

@@ -303,7 +303,7 @@ def _batch_answer(predictor: Predictor, segments: np.ndarray, **options: object)
     cut = predictor.threshold_for(options.get("safety"), options.get("threshold"))  # type: ignore[arg-type]
     points = interpolate(segments, 0.05)
     q = points.q.astype(np.float32)
-    probability = predictor.predict_proba(q, safety=options.get("safety") is not None)
+    probability = predictor.predict_proba(q, margined=options.get("safety") is not None)
     answer = predictor.decide(q, probability, cut, bool(options.get("verify", False)))
     free, first = summarise(points, answer.collision)
     return SegmentAnswer(free, first, len(q), int(answer.verified.sum()), cut)
@@ -527,7 +527,7 @@ def test_term_margins_lower_their_terms_pairs_on_every_path(trained: tuple[Regis
     predictor = Predictor(model_id, model, manifest, "cpu")
     rows = q[:40].numpy()
     np.testing.assert_allclose(
-        predictor.predict_proba(rows, safety=True),
+        predictor.predict_proba(rows, margined=True),
         torch.sigmoid(reference[:40]).numpy(),
         atol=1e-4,
     )

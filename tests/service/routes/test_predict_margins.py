@@ -61,7 +61,7 @@ def test_safety_requests_answer_with_the_term_margins(root: Path, http: TestClie
     assert predictor.safety_module is not predictor.module
     rng = np.random.default_rng(9)
     q = rng.uniform(predictor.lower, predictor.upper, (200, predictor.dof))
-    plain, margined = predictor.predict_proba(q), predictor.predict_proba(q, safety=True)
+    plain, margined = predictor.predict_proba(q), predictor.predict_proba(q, margined=True)
     assert (margined >= plain - 1e-6).all() and (margined > plain + 1e-3).any()
     body = {"model_id": MARGINED, "configurations": q.tolist(), "return_probabilities": True}
     default = http.post("/predict", json=body).json()
@@ -99,5 +99,5 @@ def test_a_model_without_margins_answers_alike_at_every_level(root: Path) -> Non
     assert torch.bfloat16 in {p.dtype for p in served_bf16.module.parameters()}
     q = np.random.default_rng(4).uniform(predictor.lower, predictor.upper, (300, predictor.dof))
     np.testing.assert_array_equal(
-        served_bf16.predict_proba(q, safety=True), predictor.predict_proba(q, safety=True)
+        served_bf16.predict_proba(q, margined=True), predictor.predict_proba(q, margined=True)
     )
