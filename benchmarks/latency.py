@@ -42,7 +42,7 @@ import numpy as np
 import torch
 from local_service import running_service
 from report import machine as machine_info
-from serving import run_cell
+from serving import predict_call, run_cell
 
 from deepcollide_core.clearance import ClearanceWorld
 from deepcollide_core.fastlinks import FastLinks
@@ -182,8 +182,8 @@ def verified_rows(registry: Registry, model_id: str, q: np.ndarray) -> dict[str,
 
 def http_rows(root: Path, model_id: str, q: np.ndarray) -> dict[str, float]:
     with running_service(root, quiet=True) as url:
-        json_one = run_cell(url, model_id, q[:1], 1, binary=False, seconds=3.0)
-        npy_big = run_cell(url, model_id, q[:20_000], 1, binary=True, seconds=6.0)
+        json_one = run_cell(url, predict_call(model_id, q[:1], binary=False), 1, seconds=3.0)
+        npy_big = run_cell(url, predict_call(model_id, q[:20_000], binary=True), 1, seconds=6.0)
     return {
         "json_batch1_p50_ms": json_one["p50_ms"],
         "npy_batch20000_configs_per_s": npy_big["configs_per_s"],
