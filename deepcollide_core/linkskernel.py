@@ -12,7 +12,11 @@ levels (the pipeline scores through the module that serves) and walks planners' 
 within 1e-5 m (tests/core/models/test_links.py).
 
 numba compiles on first use (cached on disk, `cache=True`); `available()` is False where it
-cannot be imported, and `FastLinks` then keeps its torch path for every batch.
+cannot be imported, and `FastLinks` then keeps its torch path for every batch. numba keys a
+cached function on its own file only: after editing this file, delete the `linkedges.*.nbi`
+and `linkedges.*.nbc` files in `deepcollide_core/__pycache__/`, or the edge walk keeps running
+the old code of the functions it calls from here (an installed release is not affected: every
+file is new).
 """
 
 from __future__ import annotations
@@ -612,8 +616,8 @@ def _settle(
                 frames[g], types[g], frame_b, type_b, other, kind, coverings, obstacles, w.spheres
             )
             value = np.inf
-            if lb > 0.0:
-                value = lb - margin[p]
+            if lb > 0.0:  # proved free: above every cut (models.links.settled_values)
+                value = lb + proven_offset - margin[p]
             elif ub < 0.0:
                 value = ub - proven_offset - margin[p]
                 proven = True
@@ -740,8 +744,9 @@ def clearances(
     threads: int = 1,
 ) -> np.ndarray:
     """Each configuration's clearance (n,) float64 under `model` (`compiled`), in metres, at
-    most `max_distance` (a pair proved penetrating answers its ub less `proven_offset`,
-    models.links.settled_values), from rows q (n, dof) read as float32, as the model does."""
+    most `max_distance` (a pair proved penetrating answers its ub less `proven_offset`, one
+    proved free its lb plus it: models.links.settled_values), from rows q (n, dof) read as
+    float32, as the model does."""
     rows = np.ascontiguousarray(q)
     return _split(
         lambda part, *a: _clearances(model, part, *a), rows, threads, max_distance, proven_offset

@@ -46,7 +46,11 @@ from deepcollide_core.manifest import (
     Sizes,
 )
 from deepcollide_core.models import CollisionModel, export_model
-from deepcollide_core.models.links import clearance_of_probability, with_term_margins
+from deepcollide_core.models.links import (
+    SETTLING_VERSION,
+    clearance_of_probability,
+    with_term_margins,
+)
 from deepcollide_core.predictor import resolve_device
 from deepcollide_core.progress import STAGE_SPANS, ProgressCallback, Stage
 from deepcollide_core.registry import Registry
@@ -169,6 +173,7 @@ def _certification(parts: CalibrationParts | None, terms: int) -> dict[str, Any]
     return {
         "distribution": parts.distribution if parts else None,
         "pass": "served (fastpath.serving_module, with the term margins), on the CPU",
+        "settling": SETTLING_VERSION,
         "dtype": CERTIFIED_DTYPE,
         "confidence": CONFIDENCE,
         "bound_confidence": bound_confidence(terms),

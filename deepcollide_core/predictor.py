@@ -34,7 +34,12 @@ from deepcollide_core.labeling import label_options
 from deepcollide_core.linkedges import EdgeWalk
 from deepcollide_core.manifest import Manifest, OperatingPoint, VerificationBand
 from deepcollide_core.models import CollisionModel, import_model
-from deepcollide_core.models.links import clearance_of_probability, with_term_margins
+from deepcollide_core.models.links import (
+    SETTLING_VERSION,
+    LinksHead,
+    clearance_of_probability,
+    with_term_margins,
+)
 from deepcollide_core.registry import Registry
 from deepcollide_core.scene import Scene
 from deepcollide_core.segments import (
@@ -148,11 +153,28 @@ class Predictor:
 
     def threshold_for(self, safety: float | None, threshold: float | None) -> float:
         """The decision threshold of a request: a stored safety level, a raw value, or 0.5."""
+        if safety is not None:
+            self._refuse_stale_certificate(safety)
         return threshold_for(self.operating_points, safety, threshold, f"model {self.model_id}")
+
+    def _refuse_stale_certificate(self, safety: float) -> None:
+        """`InvalidInput` when this links model's safety levels were certified under an earlier
+        settling rule (models.links.SETTLING_VERSION): their bounds are not of the pass that
+        answers now, and a silently different certificate is no certificate."""
+        if not isinstance(getattr(self.model, "head", None), LinksHead):
+            return
+        certification = self.manifest.evaluation.certification or {}
+        if certification.get("settling") != SETTLING_VERSION:
+            raise InvalidInput(
+                f"model {self.model_id} cannot answer safety {safety}: its levels were certified "
+                "on an earlier serving pass (before pairs proved free answered free); retrain it "
+                "(the same request) to certify them on the pass that serves"
+            )
 
     def uncertified_terms(self, safety: float) -> list[str]:
         """The OR-terms safety level `safety` answers without a certificate of their own
         (`decision.uncertified_terms`); `InvalidInput` for a level it cannot answer."""
+        self._refuse_stale_certificate(safety)
         names = self.manifest.term_names
         return uncertified_terms(self.operating_points, safety, names, f"model {self.model_id}")
 
@@ -243,7 +265,7 @@ class Predictor:
                 f"segments must have shape (m, 2, {self.dof}) with m >= 1, got {array.shape}"
             )
         self.validate(array.reshape(-1, self.dof))  # endpoints in limits ⇒ every point is
-        cut = threshold_for(self.operating_points, safety, threshold, f"model {self.model_id}")
+        cut = self.threshold_for(safety, threshold)
         uncertified = None if safety is None else self.uncertified_terms(safety)
         module = self.safety_module if safety is not None else self.module
         if self.device == "cpu" and isinstance(module, FastLinks) and 0.0 < cut < 1.0:

@@ -50,6 +50,7 @@ __all__ = [
     "LOGIT_METRES",
     "NET_NAMES",
     "PROVEN_OFFSET",
+    "SETTLING_VERSION",
     "Fourier",
     "LinksConfig",
     "LinksHead",
@@ -452,17 +453,27 @@ def with_term_margins(model: nn.Module) -> nn.Module:
     return model
 
 
+SETTLING_VERSION = 2
+"""Which rule the mid-phase's settled pairs answer by (`settled_values`), recorded with a links
+model's certificate: 2 since pairs proved free answer above every cut (1: their lb). A
+certificate computed under another rule is not one of the pass that serves."""
+
 PROVEN_OFFSET = MAX_DISTANCE
-"""Metres a pair proved penetrating answers below its coverings' ub: below every threshold's
-clearance margin, so a proof outranks any calibration — a certified threshold may sit at a
-negative margin (an accurate model's 99.5 % point was at −0.17 mm) — while the answer keeps
-the coverings' gradient, pointing out of the collision."""
+"""Metres a pair proved penetrating answers below its coverings' ub, and a pair proved free
+above their lb. Below (above) every threshold's clearance margin: a proof outranks any
+calibration — a certified threshold may sit at a negative margin (an accurate model's 99.5 %
+point was at −0.17 mm) or at several millimetres — while a proved collision keeps the
+coverings' gradient, pointing out of it. A configuration whose every candidate pair is proved
+free thus answers `MAX_DISTANCE`, free at every threshold and safety level, as one with no
+candidate pair does: its term margins buy no recall (the outer coverings contain the links)
+and would only give its free space away."""
 
 
 def settled_values(lb: torch.Tensor, ub: torch.Tensor) -> torch.Tensor:
-    """The mid-phase's answer of each pair (metres): lb where proved free, ub −
-    `PROVEN_OFFSET` where proved penetrating, ub where ambiguous (a network's where asked)."""
-    return torch.where(lb > 0, lb, torch.where(ub < 0, ub - PROVEN_OFFSET, ub))
+    """The mid-phase's answer of each pair (metres): lb + `PROVEN_OFFSET` where proved free,
+    ub − `PROVEN_OFFSET` where proved penetrating, ub where ambiguous (a network's where
+    asked)."""
+    return torch.where(lb > 0, lb + PROVEN_OFFSET, torch.where(ub < 0, ub - PROVEN_OFFSET, ub))
 
 
 def proven_colliding(row: torch.Tensor, ub: torch.Tensor, configurations: int) -> torch.Tensor:

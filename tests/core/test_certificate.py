@@ -8,6 +8,8 @@ labels, and on fresh points along planner edges.
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -18,14 +20,16 @@ from deepcollide_core.calibration import (
     operating_point,
 )
 from deepcollide_core.dataset import Dataset
+from deepcollide_core.errors import InvalidInput
 from deepcollide_core.labeling import Labeler, Rows, label_options
+from deepcollide_core.models.links import SETTLING_VERSION
 from deepcollide_core.pipeline import planner_points, run_training
 from deepcollide_core.predictor import Predictor
-from deepcollide_core.registry import Registry
+from deepcollide_core.registry import MANIFEST_FILE, Registry
 from deepcollide_core.sampling import uniform
 from deepcollide_core.spec import TrainingRequest
 from deepcollide_core.termmargins import calibration_parts
-from tests.helpers import two_arm_scene
+from tests.helpers import clone_model, two_arm_scene
 
 pytestmark = pytest.mark.slow
 
@@ -171,3 +175,35 @@ def test_the_planner_edge_bounds_hold_on_fresh_planner_edges(
         for t, name in enumerate(points.term_names):
             bound = edges["terms"][name]["tpr_lower_bound"]
             assert caught[points.terms[:, t] == 1].mean() >= bound
+
+
+@pytest.mark.parametrize("settling", [None, 1])
+def test_levels_certified_under_another_settling_rule_are_refused(
+    certified: tuple[Registry, str], settling: int | None
+) -> None:
+    """A links model certified before pairs proved free answered free (no `settling`, or 1)
+    answers no safety level: its bounds are not of the pass that serves. Thresholds still
+    answer, and the model retrained today certifies (the fixture's own levels answer)."""
+    registry, model_id = certified
+    served = Predictor.load(registry, model_id)
+    assert served.manifest.evaluation.certification is not None
+    assert served.manifest.evaluation.certification["settling"] == SETTLING_VERSION
+    assert served.threshold_for(0.995, None) > 0
+    older = "m-00000000000005e7" if settling is None else "m-00000000000005e1"
+    target = clone_model(registry.root, model_id, older)
+    manifest = json.loads((target / MANIFEST_FILE).read_text())
+    if settling is None:
+        manifest["evaluation"]["certification"].pop("settling")
+    else:
+        manifest["evaluation"]["certification"]["settling"] = settling
+    (target / MANIFEST_FILE).write_text(json.dumps(manifest))
+    stale = Predictor.load(registry, older)
+    for ask in (
+        lambda: stale.threshold_for(0.995, None),
+        lambda: stale.uncertified_terms(0.995),
+        lambda: stale.check_segments(np.zeros((1, 2, stale.dof)), 0.1, safety=0.995),
+    ):
+        with pytest.raises(InvalidInput, match="earlier serving pass.*retrain"):
+            ask()
+    assert stale.threshold_for(None, 0.3) == 0.3
+    assert stale.check_segments(np.zeros((1, 2, stale.dof)), 0.1).configurations >= 2
