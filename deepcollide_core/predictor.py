@@ -103,6 +103,11 @@ class Predictor:
                 f"model {model_id}: the network takes {model.dof} joints, the manifest {self.dof}"
             )
         self.model = model.to(device).eval()  # eager float32: gradients, clearance
+        # Safety levels certified under an earlier settling rule (models.links.SETTLING_VERSION)
+        # are not bounds of the pass that answers now: read once, refused at every safety call.
+        self._stale_certificate = isinstance(model.head, LinksHead) and (
+            (manifest.evaluation.certification or {}).get("settling") != SETTLING_VERSION
+        )
         self.module = self.inference_module(model, manifest, device)
         self.safety_module = self.module  # what the safety levels answer with: the model
         certified = Predictor.serving_dtype(manifest, device) == CERTIFIED_DTYPE
@@ -158,13 +163,9 @@ class Predictor:
         return threshold_for(self.operating_points, safety, threshold, f"model {self.model_id}")
 
     def _refuse_stale_certificate(self, safety: float) -> None:
-        """`InvalidInput` when this links model's safety levels were certified under an earlier
-        settling rule (models.links.SETTLING_VERSION): their bounds are not of the pass that
-        answers now, and a silently different certificate is no certificate."""
-        if not isinstance(getattr(self.model, "head", None), LinksHead):
-            return
-        certification = self.manifest.evaluation.certification or {}
-        if certification.get("settling") != SETTLING_VERSION:
+        """`InvalidInput` when the safety levels are stale (`_stale_certificate`): a silently
+        different certificate is no certificate."""
+        if self._stale_certificate:
             raise InvalidInput(
                 f"model {self.model_id} cannot answer safety {safety}: its levels were certified "
                 "on an earlier serving pass (before pairs proved free answered free); retrain it "
