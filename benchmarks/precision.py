@@ -188,6 +188,7 @@ def figures(
             (t["positives"] for t in more_terms.values()), default=None
         ),
         "term_top_up_rows": evaluation.get("term_top_up_rows"),
+        "term_top_up_labels": evaluation.get("term_top_up_labels"),
         "us_served": evaluation["inference_seconds_per_config"]["cpu"] * 1e6,
         "train_seconds": evaluation["train_seconds"],
         "labels": labels,

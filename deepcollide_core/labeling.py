@@ -32,7 +32,8 @@ import numpy as np
 from pydantic import Field
 
 from deepcollide_core.dataset import Dataset
-from deepcollide_core.sampling import BLOCK_SIZE, Split, label_dataset, label_rows
+from deepcollide_core.errors import InvalidInput
+from deepcollide_core.sampling import BLOCK_SIZE, Split, label_dataset, label_rows, uniform_rows
 from deepcollide_core.scene import Scene
 from deepcollide_core.simulation import CollisionWorld, LabelOptions, LabelWorld
 from deepcollide_core.spec import TERM_TOP_UP_FACTOR, DatasetSpec, TrainingRequest, resolve_scene
@@ -98,6 +99,13 @@ class Rows:
             stop,
             dataset.max_penetration,
         )
+
+    def configurations(self, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+        """The rows' configurations, unlabelled (a uniform split's only: a rejection row
+        exists only once labelled)."""
+        if self.sampling != "uniform":
+            raise InvalidInput(f"{self.split} rows drawn by {self.sampling!r} need their labels")
+        return uniform_rows(self.seed, self.split, self.start, self.stop, lower, upper)
 
     def blocks(self) -> list[Rows]:
         """The same rows cut at the seeded block boundaries, in order."""
@@ -262,12 +270,13 @@ def label_chunk(
 class TermTopUp:
     """Calibration-stream rows labelled after the calibration split (`term_top_up`): `rows`
     are the ones kept, `joins[i, t]` whether row i is a positive of term t that joins t's
-    certification, `overall[i]` whether it joins the overall one, `labelled` how many rows
-    were labelled in all."""
+    certification, `overall[i]` whether it joins the overall one, `drawn` how many rows of
+    the stream were drawn, `labelled` how many of them PyBullet labelled (those that count)."""
 
     rows: Dataset
     joins: np.ndarray
     overall: np.ndarray
+    drawn: int
     labelled: int
 
 
@@ -286,8 +295,10 @@ def term_top_up(
     colliding is left too rare to certify). `counts_for(q)`: which configurations count (the
     model's unproven ones, calibration.py); all if None.
 
-    Fresh uniform rows of the calibration stream, after the split's own, are labelled (contacts
-    only: certification needs the labels) one split-sized chunk at a time while one is short,
+    Fresh uniform rows of the calibration stream, after the split's own, are drawn one
+    split-sized chunk at a time while one is short, and those that count are labelled
+    (contacts only: certification needs the labels; on the paper's scenes two in three uniform
+    rows are proved colliding, so this labels a third of them),
     up to `TERM_TOP_UP_FACTOR` × the split; `term_positives` 0 turns it off. `part` (j, k):
     the chunks are dealt out in turn to k parts of the stream and this is part j, which labels
     only its own chunks, at most its 1/k share of the cap, and looks only at its own rows
@@ -307,7 +318,7 @@ def term_top_up(
     chunk = max(size, PARALLEL_MIN_ROWS)
     index, parts = part
     limit = size + TERM_TOP_UP_FACTOR * size
-    labelled = 0
+    drawn = labelled = 0
     kept: list[Dataset] = []
     joins: list[np.ndarray] = []
     with Labeler(scene, label_options(request)) as labeler:
@@ -315,13 +326,18 @@ def term_top_up(
             short = (counts > 0) & (counts < wants)
             if not short.any():
                 break
-            rows = labeler.rows(Rows.of(dataset, "calibration", start, min(start + chunk, limit)))
+            drawn_rows = Rows.of(dataset, "calibration", start, min(start + chunk, limit))
+            q = drawn_rows.configurations(labeler.lower, labeler.upper)
+            drawn += len(q)
+            if counts_for is not None:
+                q = q[counts_for(q)]
+            if not len(q):
+                continue
+            rows = labeler.configurations(q)
             labelled += len(rows)
             positive: np.ndarray = rows.terms == 1
             joined = np.concatenate([positive, positive.any(axis=1, keepdims=True)], axis=1)
             joined &= short
-            if counts_for is not None:
-                joined &= counts_for(rows.q)[:, None]
             counts += joined.sum(axis=0)
             keep = np.asarray(joined.any(axis=1))
             kept.append(rows.rows(keep))
@@ -329,4 +345,4 @@ def term_top_up(
     if not kept:
         return None
     joined = np.concatenate(joins)
-    return TermTopUp(Dataset.concatenate(kept), joined[:, :-1], joined[:, -1], labelled)
+    return TermTopUp(Dataset.concatenate(kept), joined[:, :-1], joined[:, -1], drawn, labelled)

@@ -141,7 +141,10 @@ class Evaluation(Record):
     serving_dtype: ServingDtype | None = None
     calibration_size: int | None = None
     term_top_up_rows: int | None = None
-    """Calibration rows labelled after the split for rare OR-terms (`labeling.term_top_up`)."""
+    """Calibration rows drawn after the split for rare OR-terms and the overall bound
+    (`labeling.term_top_up`)."""
+    term_top_up_labels: int | None = None
+    """How many of them PyBullet labelled: those the model does not prove colliding."""
     term_margins_m: dict[str, float] | None = None
     """A links model's clearance margin per OR-term, chosen on the calibration rows
     (`termmargins.fit_term_margins`); terms not named have none."""

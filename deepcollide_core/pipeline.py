@@ -168,7 +168,8 @@ def _certification(parts: CalibrationParts | None, terms: int) -> dict[str, Any]
     def rows(data: Dataset | None, top_up: TermTopUp | None) -> dict[str, int] | None:
         if data is None:
             return None
-        return {"rows": len(data), "top_up_rows": top_up.labelled if top_up else 0}
+        drawn, labelled = (top_up.drawn, top_up.labelled) if top_up else (0, 0)
+        return {"rows": len(data), "top_up_rows": drawn, "top_up_labels": labelled}
 
     return {
         "distribution": parts.distribution if parts else None,
@@ -243,7 +244,8 @@ def evaluate(
         )
     if calibration is not None and (top_up or calibration.fit_top_up):
         top_ups = (top_up, calibration.fit_top_up)
-        evaluation["term_top_up_rows"] = sum(t.labelled for t in top_ups if t is not None)
+        evaluation["term_top_up_rows"] = sum(t.drawn for t in top_ups if t is not None)
+        evaluation["term_top_up_labels"] = sum(t.labelled for t in top_ups if t is not None)
     proven = (
         proven_colliding_rows(model, certify.q) if certify else np.zeros(0, dtype=bool),
         proven_colliding_rows(model, test.q) if test else None,

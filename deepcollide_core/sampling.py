@@ -34,6 +34,7 @@ __all__ = [
     "label_rows",
     "rejection",
     "uniform",
+    "uniform_rows",
 ]
 
 BLOCK_SIZE = 1000
@@ -119,10 +120,10 @@ def label_rows(
     """Rows [start, stop) of a split, labelled; equal to the same rows of any other run."""
     if not 0 <= start < stop:
         raise InvalidInput(f"row range [{start}, {stop}) is empty or negative")
+    if sampling == "uniform":
+        return label_dataset(world, uniform_rows(seed, split, start, stop, lower, upper))
     parts = []
-    for block in range(start // BLOCK_SIZE, (stop - 1) // BLOCK_SIZE + 1):
-        first = block * BLOCK_SIZE
-        size = min(BLOCK_SIZE, stop - first)  # a block's rows are a prefix-stable sequence
+    for block, first, size in _blocks(start, stop):
         rng = block_rng(seed, split, block)
         if block_method(sampling, block) == "uniform":
             part = label_dataset(world, uniform(rng, lower, upper, size))
@@ -130,3 +131,27 @@ def label_rows(
             part = rejection(world, rng, lower, upper, size, max_penetration)
         parts.append(part.rows(slice(max(start - first, 0), size)))
     return Dataset.concatenate(parts)
+
+
+def uniform_rows(
+    seed: int, split: Split, start: int, stop: int, lower: np.ndarray, upper: np.ndarray
+) -> np.ndarray:
+    """Rows [start, stop) of a uniform split, unlabelled: the configurations `label_rows`
+    labels there, so a caller can label only those it needs (`labeling.term_top_up`)."""
+    if not 0 <= start < stop:
+        raise InvalidInput(f"row range [{start}, {stop}) is empty or negative")
+    return np.concatenate(
+        [
+            uniform(block_rng(seed, split, block), lower, upper, size)[max(start - first, 0) :]
+            for block, first, size in _blocks(start, stop)
+        ]
+    )
+
+
+def _blocks(start: int, stop: int) -> list[tuple[int, int, int]]:
+    """(block index, its first row, rows drawn from it) of the seeded blocks rows [start, stop)
+    touch: a block's rows are a prefix-stable sequence, so drawing `size` of them is enough."""
+    return [
+        (block, block * BLOCK_SIZE, min(BLOCK_SIZE, stop - block * BLOCK_SIZE))
+        for block in range(start // BLOCK_SIZE, (stop - 1) // BLOCK_SIZE + 1)
+    ]

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from deepcollide_core.dataset import Dataset
+from deepcollide_core.errors import InvalidInput
 from deepcollide_core.labeling import (
     TERM_TOP_UP_FACTOR,
     Labeler,
@@ -25,6 +27,21 @@ def test_the_test_split_is_uniform_whatever_the_training_sampling() -> None:
     assert Rows.of(dataset, "test", 0, 10).sampling == "uniform"
     blocks = Rows.of(dataset, "train", 500, 2600).blocks()
     assert [(b.start, b.stop) for b in blocks] == [(500, 1000), (1000, 2000), (2000, 2600)]
+
+
+def test_a_uniform_split_draws_the_configurations_it_labels() -> None:
+    """`Rows.configurations` is what the top-up draws without labelling: the very rows
+    `Labeler.rows` labels there, across block boundaries; rejection rows exist only labelled."""
+    request = tiny_request()
+    scene = resolve_scene(request.scene)
+    rows = Rows.of(request.dataset, "calibration", 1500, 3700)
+    with Labeler(scene, label_options(request), workers=1) as labeler:
+        labelled = labeler.rows(rows)
+        drawn = rows.configurations(labeler.lower, labeler.upper)
+    assert drawn.shape == labelled.q.shape and np.array_equal(drawn, labelled.q)
+    train = request.dataset.model_copy(update={"sampling": "rejection"})
+    with pytest.raises(InvalidInput, match="need their labels"):
+        Rows.of(train, "train", 0, 10).configurations(labeler.lower, labeler.upper)
 
 
 def test_pool_labels_equal_in_process_labels() -> None:
@@ -90,24 +107,29 @@ def test_term_top_up_counts_only_the_configurations_that_count() -> None:
 
     with Labeler(scene, label_options(request), workers=1) as labeler:
         split = labeler.rows(Rows.of(request.dataset, "calibration", 0, 1000))
+        scene_lower, scene_upper = labeler.lower, labeler.upper
     counting = split.terms & counts_for(split.q)[:, None]
     every = term_top_up(request, scene, split.terms)
     top_up = term_top_up(request, scene, counting, counts_for)
     assert every is not None and top_up is not None and not top_up.overall.any()
     assert counts_for(top_up.rows.q[top_up.joins.any(axis=1)]).all()
-    assert top_up.labelled >= every.labelled  # fewer positives count: at least as many rows
+    assert top_up.drawn >= every.drawn  # fewer positives count: at least as many rows
+    # only the drawn rows that count cost a PyBullet label
+    drawn = Rows.of(request.dataset, "calibration", 1000, 1000 + top_up.drawn)
+    assert top_up.labelled == counts_for(drawn.configurations(scene_lower, scene_upper)).sum()
+    assert 0 < top_up.labelled < top_up.drawn and every.labelled == every.drawn
     counts = counting.sum(axis=0)
     short = (counts > 0) & (counts < 150)
     reached = counts + top_up.joins.sum(axis=0)
-    assert ((reached >= 150) | ~short).all() or top_up.labelled == TERM_TOP_UP_FACTOR * 1000
+    assert ((reached >= 150) | ~short).all() or top_up.drawn == TERM_TOP_UP_FACTOR * 1000
     # the overall certification is topped up too while it is short of counting positives
     overall = int(counting.any(axis=1).sum())
     wanted = overall + 400
     both = term_top_up(request, scene, counting, counts_for, overall_positives=wanted)
-    assert both is not None and both.labelled >= top_up.labelled
+    assert both is not None and both.drawn >= top_up.drawn
     joined = both.rows.rows(both.overall)
     assert (joined.y == 1).all() and counts_for(joined.q).all()
-    assert overall + len(joined) >= wanted or both.labelled == TERM_TOP_UP_FACTOR * 1000
+    assert overall + len(joined) >= wanted or both.drawn == TERM_TOP_UP_FACTOR * 1000
 
 
 def test_the_parts_of_a_top_up_label_disjoint_rows_within_their_share() -> None:

@@ -435,7 +435,9 @@ def test_operating_points_are_certified_on_the_unproven_positives(
     assert proven.any() and (calibration.y[proven] == 1).all()
     unproven = int(((calibration.y == 1) & ~proven).sum())
     assert unproven < OVERALL_POSITIVES  # so the overall bound was topped up
-    topped_up = (manifest.evaluation.certification or {})["certify"]["top_up_rows"]
+    certify = (manifest.evaluation.certification or {})["certify"]
+    topped_up = certify["top_up_rows"]
+    assert 0 < certify["top_up_labels"] < topped_up  # the proved collisions cost no label
     points = [p for p in manifest.evaluation.operating_points if p.threshold is not None]
     assert points
     for point in points:
