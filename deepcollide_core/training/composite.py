@@ -36,7 +36,7 @@ from deepcollide_core.models.composite import (
 )
 from deepcollide_core.models.features import FeatureMap
 from deepcollide_core.spec import CompositeParams
-from deepcollide_core.training.context import FitContext
+from deepcollide_core.training.context import FitJob
 from deepcollide_core.training.loop import EpochLoop, Progress, train_epochs
 from deepcollide_core.training.prepare import check_splits, features_of, seeded, targets
 from deepcollide_core.training.recipes import clean_optimizer, epoch_loop
@@ -229,17 +229,14 @@ def _train_group(
     return epochs, log, rates
 
 
-def train_composite(
-    params: CompositeParams,
-    kinematics: SceneKinematics,
-    train: Dataset,
-    validation: Dataset,
-    *,
-    progress: Progress | None = None,
-    device: str = "cpu",
-    context: FitContext | None = None,
-) -> FitResult:
+def train_composite(params: CompositeParams, job: FitJob) -> FitResult:
     """Plan every term's mode from the per-term labels, then train each group of networks."""
+    kinematics, train, validation, progress = (
+        job.kinematics,
+        job.train,
+        job.validation,
+        job.progress,
+    )
     start_time = time.perf_counter()
     check_splits(kinematics, train, validation)
     term_names = train.term_names
@@ -257,7 +254,7 @@ def train_composite(
     loop = epoch_loop("default", params.epochs, params.batch_size)  # the clean recipe
     history: dict[str, Any] = {
         "seed": params.seed,
-        "device": device,
+        "device": job.device,
         "threads": torch.get_num_threads(),
         "min_term_positives": MIN_TERM_POSITIVES,
         "reach_margin": REACH_MARGIN,
@@ -283,7 +280,7 @@ def train_composite(
                 loop,
                 rng,
                 report,
-                device,
+                job.device,
             )
             for t, term_rates in zip(members, rates, strict=True):
                 history["terms"][config.terms[t].name].update(term_rates)

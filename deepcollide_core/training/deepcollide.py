@@ -13,14 +13,13 @@ from typing import Any
 import torch
 from torch import nn
 
-from deepcollide_core.dataset import Dataset
 from deepcollide_core.kinematics import SceneKinematics
 from deepcollide_core.models import CollisionModel, FitResult
 from deepcollide_core.models.deepcollide import DeepCollideConfig, DeepCollideNet
 from deepcollide_core.models.features import FeatureMap
 from deepcollide_core.spec import DeepCollideParams
-from deepcollide_core.training.context import FitContext
-from deepcollide_core.training.loop import BestState, LossFn, Progress, train_epochs
+from deepcollide_core.training.context import FitJob
+from deepcollide_core.training.loop import BestState, LossFn, train_epochs
 from deepcollide_core.training.prepare import check_splits, features_of, seeded, targets
 from deepcollide_core.training.recipes import (
     PAPER_ETA_MIN,
@@ -56,17 +55,14 @@ def _build(
     return CollisionModel("deepcollide", features, net, params.model_dump(mode="json")), net
 
 
-def train_deepcollide(
-    params: DeepCollideParams,
-    kinematics: SceneKinematics,
-    train: Dataset,
-    validation: Dataset,
-    *,
-    progress: Progress | None = None,
-    device: str = "cpu",
-    context: FitContext | None = None,
-) -> FitResult:
+def train_deepcollide(params: DeepCollideParams, job: FitJob) -> FitResult:
     """Train a DeepCollide network with the recipe `params.recipe` names (`recipes`)."""
+    kinematics, train, validation, progress = (
+        job.kinematics,
+        job.train,
+        job.validation,
+        job.progress,
+    )
     start_time = time.perf_counter()
     check_splits(kinematics, train, validation)
     recipe = resolve_recipe(params)
@@ -74,9 +70,9 @@ def train_deepcollide(
     with seeded(params.seed) as rng:
         model, net = _build(params, recipe, kinematics, torch.from_numpy(train.q))
         x_train, x_val = features_of(model.features, train), features_of(model.features, validation)
-        net.to(device)
-        x_train, x_val = x_train.to(device), x_val.to(device)
-        t_train, t_val = targets(train.y, device), targets(validation.y, device)
+        net.to(job.device)
+        x_train, x_val = x_train.to(job.device), x_val.to(job.device)
+        t_train, t_val = targets(train.y, job.device), targets(validation.y, job.device)
 
         n = x_train.shape[0]
         optimizer: torch.optim.Optimizer
@@ -100,7 +96,7 @@ def train_deepcollide(
                 net, recipe.learning_rate, recipe.epochs, n, recipe.batch_size
             )
             bce = nn.BCEWithLogitsLoss(
-                pos_weight=torch.tensor([params.beta], device=device), reduction="sum"
+                pos_weight=torch.tensor([params.beta], device=job.device), reduction="sum"
             )
             loss_fn = val_loss_fn = bce
 
@@ -121,7 +117,7 @@ def train_deepcollide(
     history: dict[str, Any] = {
         "recipe": asdict(recipe),
         "seed": params.seed,
-        "device": device,
+        "device": job.device,
         "threads": torch.get_num_threads(),
         **log,
         "best_epoch": checkpoint.best_epoch,

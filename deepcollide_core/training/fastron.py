@@ -20,14 +20,12 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
-from deepcollide_core.dataset import Dataset
 from deepcollide_core.errors import InvalidInput
-from deepcollide_core.kinematics import SceneKinematics
 from deepcollide_core.models import CollisionModel, FitResult
 from deepcollide_core.models.fastron import FastronKernel
 from deepcollide_core.models.features import FeatureMap
 from deepcollide_core.spec import FastronParams
-from deepcollide_core.training.context import FitContext
+from deepcollide_core.training.context import FitJob
 from deepcollide_core.training.loop import Progress
 from deepcollide_core.training.prepare import check_data
 
@@ -174,22 +172,19 @@ def fit_fastron(
     )
 
 
-def train_fastron(
-    params: FastronParams,
-    kinematics: SceneKinematics,
-    train: Dataset,
-    validation: Dataset,
-    *,
-    progress: Progress | None = None,
-    device: str = "cpu",
-    context: FitContext | None = None,
-) -> FitResult:
+def train_fastron(params: FastronParams, job: FitJob) -> FitResult:
     """Fastron FK on raw COM features. A one-shot batch fit: `epochs_run` is 1.
 
     It fits in float64 on the CPU whatever `device` says (the kernel's Gram columns are numpy).
     Like the authors' baseline it trains on the training set only; the validation set is
     scored for the history, not used for selection.
     """
+    kinematics, train, validation, progress = (
+        job.kinematics,
+        job.train,
+        job.validation,
+        job.progress,
+    )
     start_time = time.perf_counter()
     check_data(kinematics, train, "training set")
     check_data(kinematics, validation, "validation set")

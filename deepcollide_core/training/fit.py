@@ -1,10 +1,9 @@
 """The trainers' kinds table and the one call that fits whatever a spec asks for.
 
-Every trainer takes (params, kinematics, train, validation, *, progress, device, context) and
-returns a `FitResult`; `TRAINERS` maps each model kind to its trainer, as `models.HEADS` maps it
-to its architecture. `context` (the scene, a cache directory) is read by the kinds that place
-obstacles themselves (the pair and sphere kinds); the others learn from the robots'
-kinematics alone and ignore it.
+Every trainer takes (params, `FitJob`) and returns a `FitResult`; `TRAINERS` maps each model
+kind to its trainer, as `models.HEADS` maps it to its architecture. The job's `context` (the
+scene, a cache directory) is read by the kinds that place obstacles themselves (the pair and
+sphere kinds); the others learn from the robots' kinematics alone and ignore it.
 """
 
 from __future__ import annotations
@@ -16,7 +15,7 @@ from deepcollide_core.kinematics import SceneKinematics
 from deepcollide_core.models import FitResult
 from deepcollide_core.spec import ModelKind, ModelSpec
 from deepcollide_core.training.composite import train_composite
-from deepcollide_core.training.context import FitContext
+from deepcollide_core.training.context import FitContext, FitJob
 from deepcollide_core.training.deepcollide import train_deepcollide
 from deepcollide_core.training.fastron import train_fastron
 from deepcollide_core.training.links import train_links
@@ -27,19 +26,9 @@ __all__ = ["TRAINERS", "Trainer", "fit_model"]
 
 
 class Trainer(Protocol):
-    """Fit one model kind: its params, a scene's kinematics, the train and validation splits."""
+    """Fit one model kind: its params and one job (kinematics, splits, device, context)."""
 
-    def __call__(
-        self,
-        params: Any,
-        kinematics: SceneKinematics,
-        train: Dataset,
-        validation: Dataset,
-        *,
-        progress: Progress | None = None,
-        device: str = "cpu",
-        context: FitContext | None = None,
-    ) -> FitResult: ...
+    def __call__(self, params: Any, job: FitJob) -> FitResult: ...
 
 
 TRAINERS: dict[ModelKind, Trainer] = {
@@ -66,12 +55,5 @@ def fit_model(
     The composite kind also reads the per-term labels (`Dataset.terms`); the others ignore
     them. `progress` receives the fraction of this fit done (0..1).
     """
-    return TRAINERS[spec.kind](
-        spec.params,
-        kinematics,
-        train,
-        validation,
-        progress=progress,
-        device=device,
-        context=context,
-    )
+    job = FitJob(kinematics, train, validation, progress, device, context)
+    return TRAINERS[spec.kind](spec.params, job)

@@ -31,7 +31,6 @@ from torch import nn
 from deepcollide_core.clearance import MAX_DISTANCE
 from deepcollide_core.dataset import Clearances, Dataset
 from deepcollide_core.errors import InvalidInput
-from deepcollide_core.kinematics import SceneKinematics
 from deepcollide_core.linkpairs import PairLayout
 from deepcollide_core.models import CollisionModel, FitResult
 from deepcollide_core.models.features import FeatureMap
@@ -46,7 +45,7 @@ from deepcollide_core.models.links import (
 from deepcollide_core.scene import Scene
 from deepcollide_core.spec import LinksParams
 from deepcollide_core.spheres import FIT_PRESETS, SphereModel, fit_sphere_model, load_or_fit
-from deepcollide_core.training.context import FitContext
+from deepcollide_core.training.context import FitJob
 from deepcollide_core.training.loop import (
     BestState,
     EpochLoop,
@@ -179,27 +178,24 @@ def _check_clearances(data: Dataset, layout: PairLayout, what: str) -> Clearance
     return clearances
 
 
-def train_links(
-    params: LinksParams,
-    kinematics: SceneKinematics,
-    train: Dataset,
-    validation: Dataset,
-    *,
-    progress: Progress | None = None,
-    device: str = "cpu",
-    context: FitContext | None = None,
-) -> FitResult:
+def train_links(params: LinksParams, job: FitJob) -> FitResult:
     """Train the box, sphere and link–link networks of a scene on its labelled pairs."""
+    kinematics, train, validation, progress = (
+        job.kinematics,
+        job.train,
+        job.validation,
+        job.progress,
+    )
     started = time.perf_counter()
-    if context is None:
+    if job.context is None:
         raise InvalidInput("a deepcollide-links model needs the scene (its obstacles)")
-    scene = context.scene
+    scene = job.context.scene
     check_splits(kinematics, train, validation)
     layout = PairLayout(scene, kinematics)
     _check_clearances(train, layout, "training set")
     _check_clearances(validation, layout, "validation set")
     features = FeatureMap(kinematics, "frames")
-    fits = _coverings(params, scene, context.cache_dir)
+    fits = _coverings(params, scene, job.context.cache_dir)
     base = LinksConfig(
         scene=scene.model_dump(mode="json"),
         link_types=[shape.to_dict() for shape in layout.types],
@@ -210,8 +206,8 @@ def train_links(
         depth=params.depth,
         spheres={urdf: fit.to_dict() for urdf, fit in fits.items()},
     )
-    history: dict[str, Any] = {"seed": params.seed, "device": device, "nets": {}}
-    dtype = autocast_dtype(device) if params.bfloat16 else None
+    history: dict[str, Any] = {"seed": params.seed, "device": job.device, "nets": {}}
+    dtype = autocast_dtype(job.device) if params.bfloat16 else None
     history["autocast"] = None if dtype is None else str(dtype).removeprefix("torch.")
     with seeded(params.seed) as rng:
         head = LinksHead(base, kinematics)
@@ -232,7 +228,16 @@ def train_links(
                         progress((k + fraction) / len(NET_NAMES))
 
                 epochs, log = _fit_net(
-                    head.nets[name], tr_in, tr_t, va_in, va_t, params, rng, dtype, device, report
+                    head.nets[name],
+                    tr_in,
+                    tr_t,
+                    va_in,
+                    va_t,
+                    params,
+                    rng,
+                    dtype,
+                    job.device,
+                    report,
                 )
                 epochs_run = max(epochs_run, epochs)
                 record.update({"epochs_run": epochs, **log})

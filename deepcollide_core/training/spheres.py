@@ -10,46 +10,40 @@ from __future__ import annotations
 import dataclasses
 import time
 
-from deepcollide_core.dataset import Dataset
 from deepcollide_core.errors import InvalidInput
-from deepcollide_core.kinematics import SceneKinematics
 from deepcollide_core.models import CollisionModel, FitResult
 from deepcollide_core.models.features import FeatureMap
 from deepcollide_core.models.spheres import SpheresConfig, SpheresHead
 from deepcollide_core.spec import SpheresParams
 from deepcollide_core.spheres import FIT_PRESETS, SphereModel, fit_sphere_model, load_or_fit
-from deepcollide_core.training.context import FitContext
-from deepcollide_core.training.loop import Progress
+from deepcollide_core.training.context import FitJob
 from deepcollide_core.training.prepare import check_splits
 
 __all__ = ["fit_spheres"]
 
 
-def fit_spheres(
-    params: SpheresParams,
-    kinematics: SceneKinematics,
-    train: Dataset,
-    validation: Dataset,
-    *,
-    progress: Progress | None = None,
-    device: str = "cpu",
-    context: FitContext | None = None,
-) -> FitResult:
+def fit_spheres(params: SpheresParams, job: FitJob) -> FitResult:
     """The covering of every URDF of the scene; the labels are not used (only checked)."""
+    kinematics, train, validation, progress = (
+        job.kinematics,
+        job.train,
+        job.validation,
+        job.progress,
+    )
     started = time.perf_counter()
-    if context is None:
+    if job.context is None:
         raise InvalidInput("a spheres model needs the scene (its obstacles)")
     check_splits(kinematics, train, validation)
     options = dataclasses.replace(FIT_PRESETS[params.fit], spheres=params.spheres, seed=params.seed)
     fits: dict[str, SphereModel] = {}
-    for urdf in sorted({robot.urdf for robot in context.scene.robots}):
+    for urdf in sorted({robot.urdf for robot in job.context.scene.robots}):
         fits[urdf] = (
-            load_or_fit(urdf, context.cache_dir, options)
-            if context.cache_dir is not None
+            load_or_fit(urdf, job.context.cache_dir, options)
+            if job.context.cache_dir is not None
             else fit_sphere_model(urdf, options)
         )
     config = SpheresConfig(
-        context.scene.model_dump(mode="json"),
+        job.context.scene.model_dump(mode="json"),
         {urdf: fit.to_dict() for urdf, fit in fits.items()},
         params.margin,
     )

@@ -16,6 +16,7 @@ from deepcollide_core.errors import InvalidInput
 from deepcollide_core.kinematics import SceneKinematics
 from deepcollide_core.models import FitResult
 from deepcollide_core.spec import DeepCollideParams
+from deepcollide_core.training.context import FitJob
 from deepcollide_core.training.deepcollide import train_deepcollide
 from deepcollide_core.training.recipes import (
     EARLY_STOPPING_PATIENCE,
@@ -43,7 +44,7 @@ def data(kinematics: SceneKinematics) -> dict[str, Dataset]:
 def _fit(
     params: DeepCollideParams, kinematics: SceneKinematics, data: dict[str, Dataset]
 ) -> FitResult:
-    return train_deepcollide(params, kinematics, data["train"], data["val"])
+    return train_deepcollide(params, FitJob(kinematics, data["train"], data["val"]))
 
 
 @pytest.mark.parametrize("recipe", ["default", "paper"])
@@ -58,7 +59,9 @@ def test_recipe_learns_the_keep_out_rule(
         batch_size=64,
     )
     seen: list[float] = []
-    result = train_deepcollide(params, kinematics, data["train"], data["val"], progress=seen.append)
+    result = train_deepcollide(
+        params, FitJob(kinematics, data["train"], data["val"], progress=seen.append)
+    )
     q_test, y_test = data["test"].q, data["test"].y
     with torch.no_grad():
         predicted = (result.model(torch.from_numpy(q_test).float()) > 0).numpy()
@@ -101,7 +104,8 @@ def test_early_stopping_on_noise(kinematics: SceneKinematics, data: dict[str, Da
         frequencies=4, hidden=64, epochs=60, batch_size=32, learning_rate=1e-2
     )
     result = train_deepcollide(
-        params, kinematics, labelled(q[:300], noise[:300]), labelled(q[300:400], noise[300:])
+        params,
+        FitJob(kinematics, labelled(q[:300], noise[:300]), labelled(q[300:400], noise[300:])),
     )
     history = result.history
     assert history["stopped_early"] and result.epochs_run < 60
@@ -112,10 +116,10 @@ def test_rejects_bad_shapes(kinematics: SceneKinematics, data: dict[str, Dataset
     train, val = data["train"], data["val"]
     params = DeepCollideParams(epochs=1)
     with pytest.raises(InvalidInput, match="training set"):
-        train_deepcollide(params, kinematics, labelled(train.q[:, :6], train.y), val)
+        train_deepcollide(params, FitJob(kinematics, labelled(train.q[:, :6], train.y), val))
     with pytest.raises(InvalidInput, match="validation set"):
-        train_deepcollide(params, kinematics, train, labelled(val.q[:, :6], val.y))
+        train_deepcollide(params, FitJob(kinematics, train, labelled(val.q[:, :6], val.y)))
     with pytest.raises(InvalidInput, match="rows"):
         labelled(val.q[:5], val.y[:4])  # a split whose labels do not match its rows
     with pytest.raises(InvalidInput, match="at least"):
-        train_deepcollide(params, kinematics, train, val.rows(slice(0, 0)))
+        train_deepcollide(params, FitJob(kinematics, train, val.rows(slice(0, 0))))
