@@ -231,20 +231,15 @@ def _train_group(
 
 def train_composite(params: CompositeParams, job: FitJob) -> FitResult:
     """Plan every term's mode from the per-term labels, then train each group of networks."""
-    kinematics, train, validation, progress = (
-        job.kinematics,
-        job.train,
-        job.validation,
-        job.progress,
-    )
+    train, validation = job.train, job.validation
     start_time = time.perf_counter()
-    check_splits(kinematics, train, validation)
+    check_splits(job.kinematics, train, validation)
     term_names = train.term_names
     terms_train = _check_terms(train, term_names, "training set")
     terms_val = _check_terms(validation, term_names, "validation set")
     config = CompositeConfig(
-        arm_links=links_per_arm(kinematics),
-        terms=plan_terms(kinematics, term_names, terms_train),
+        arm_links=links_per_arm(job.kinematics),
+        terms=plan_terms(job.kinematics, term_names, terms_train),
         frequencies=params.frequencies,
         sigma=params.sigma,
         hidden=params.hidden,
@@ -263,15 +258,15 @@ def train_composite(params: CompositeParams, job: FitJob) -> FitResult:
     }
     epochs_run = 0
     with seeded(params.seed) as rng:
-        features = FeatureMap(kinematics, "fk")
+        features = FeatureMap(job.kinematics, "fk")
         head = CompositeHead(config)
         x_train, x_val = features_of(features, train), features_of(features, validation)
         groups = head.term_groups
         for k, (group, members) in enumerate(zip(groups, head.group_terms, strict=True)):
 
             def report(fraction: float, k: int = k) -> None:
-                if progress is not None:
-                    progress((k + fraction) / len(groups))
+                if job.progress is not None:
+                    job.progress((k + fraction) / len(groups))
 
             epochs, log, rates = _train_group(
                 group,
@@ -294,6 +289,6 @@ def train_composite(params: CompositeParams, job: FitJob) -> FitResult:
     with torch.no_grad():
         f_val = model(torch.from_numpy(validation.q).float())
     history["val_accuracy"] = float(((f_val > 0).numpy() == (validation.y > 0)).mean())
-    if progress is not None:
-        progress(1.0)
+    if job.progress is not None:
+        job.progress(1.0)
     return FitResult(model, time.perf_counter() - start_time, epochs_run, history)

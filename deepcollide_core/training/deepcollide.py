@@ -57,18 +57,13 @@ def _build(
 
 def train_deepcollide(params: DeepCollideParams, job: FitJob) -> FitResult:
     """Train a DeepCollide network with the recipe `params.recipe` names (`recipes`)."""
-    kinematics, train, validation, progress = (
-        job.kinematics,
-        job.train,
-        job.validation,
-        job.progress,
-    )
+    train, validation = job.train, job.validation
     start_time = time.perf_counter()
-    check_splits(kinematics, train, validation)
+    check_splits(job.kinematics, train, validation)
     recipe = resolve_recipe(params)
     paper = recipe.name == "paper"
     with seeded(params.seed) as rng:
-        model, net = _build(params, recipe, kinematics, torch.from_numpy(train.q))
+        model, net = _build(params, recipe, job.kinematics, torch.from_numpy(train.q))
         x_train, x_val = features_of(model.features, train), features_of(model.features, validation)
         net.to(job.device)
         x_train, x_val = x_train.to(job.device), x_val.to(job.device)
@@ -112,7 +107,7 @@ def train_deepcollide(params: DeepCollideParams, job: FitJob) -> FitResult:
             scheduler=scheduler,
             rng=rng,
             checkpoint=checkpoint,
-            progress=progress,
+            progress=job.progress,
         )
     history: dict[str, Any] = {
         "recipe": asdict(recipe),
@@ -123,7 +118,7 @@ def train_deepcollide(params: DeepCollideParams, job: FitJob) -> FitResult:
         "best_epoch": checkpoint.best_epoch,
         "stopped_early": epoch < recipe.epochs,
     }
-    if progress is not None:
-        progress(1.0)
+    if job.progress is not None:
+        job.progress(1.0)
     model = model.cpu().eval()
     return FitResult(model, time.perf_counter() - start_time, epoch, history)

@@ -179,16 +179,11 @@ def train_fastron(params: FastronParams, job: FitJob) -> FitResult:
     Like the authors' baseline it trains on the training set only; the validation set is
     scored for the history, not used for selection.
     """
-    kinematics, train, validation, progress = (
-        job.kinematics,
-        job.train,
-        job.validation,
-        job.progress,
-    )
+    train, validation = job.train, job.validation
     start_time = time.perf_counter()
-    check_data(kinematics, train, "training set")
-    check_data(kinematics, validation, "validation set")
-    features = FeatureMap(kinematics, "fk")
+    check_data(job.kinematics, train, "training set")
+    check_data(job.kinematics, validation, "validation set")
+    features = FeatureMap(job.kinematics, "fk")
     with torch.no_grad():
         x = features(torch.from_numpy(train.q).to(torch.float64)).numpy()
     fit = fit_fastron(
@@ -198,7 +193,7 @@ def train_fastron(params: FastronParams, job: FitJob) -> FitResult:
         beta=params.beta,
         max_updates=params.max_updates,
         max_support=params.max_support,
-        progress=progress,
+        progress=job.progress,
     )
     head = FastronKernel.from_support(fit.support, fit.alpha, params.gamma)
     model = CollisionModel("fastron", features, head, params.model_dump(mode="json")).eval()

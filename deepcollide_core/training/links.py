@@ -180,21 +180,16 @@ def _check_clearances(data: Dataset, layout: PairLayout, what: str) -> Clearance
 
 def train_links(params: LinksParams, job: FitJob) -> FitResult:
     """Train the box, sphere and link–link networks of a scene on its labelled pairs."""
-    kinematics, train, validation, progress = (
-        job.kinematics,
-        job.train,
-        job.validation,
-        job.progress,
-    )
+    train, validation = job.train, job.validation
     started = time.perf_counter()
     if job.context is None:
         raise InvalidInput("a deepcollide-links model needs the scene (its obstacles)")
     scene = job.context.scene
-    check_splits(kinematics, train, validation)
-    layout = PairLayout(scene, kinematics)
+    check_splits(job.kinematics, train, validation)
+    layout = PairLayout(scene, job.kinematics)
     _check_clearances(train, layout, "training set")
     _check_clearances(validation, layout, "validation set")
-    features = FeatureMap(kinematics, "frames")
+    features = FeatureMap(job.kinematics, "frames")
     fits = _coverings(params, scene, job.context.cache_dir)
     base = LinksConfig(
         scene=scene.model_dump(mode="json"),
@@ -210,7 +205,7 @@ def train_links(params: LinksParams, job: FitJob) -> FitResult:
     dtype = autocast_dtype(job.device) if params.bfloat16 else None
     history["autocast"] = None if dtype is None else str(dtype).removeprefix("torch.")
     with seeded(params.seed) as rng:
-        head = LinksHead(base, kinematics)
+        head = LinksHead(base, job.kinematics)
         train_inputs, settled = _split_inputs(head, features, train)
         val_inputs, _ = _split_inputs(head, features, validation)
         history["midphase_settled_pairs"] = settled
@@ -224,8 +219,8 @@ def train_links(params: LinksParams, job: FitJob) -> FitResult:
             if trained[name]:
 
                 def report(fraction: float, k: int = k) -> None:
-                    if progress is not None:
-                        progress((k + fraction) / len(NET_NAMES))
+                    if job.progress is not None:
+                        job.progress((k + fraction) / len(NET_NAMES))
 
                 epochs, log = _fit_net(
                     head.nets[name],
@@ -246,8 +241,8 @@ def train_links(params: LinksParams, job: FitJob) -> FitResult:
     head.config = config  # the same networks; only which of them answer changes
     model = CollisionModel("deepcollide-links", features, head, params.model_dump(mode="json"))
     model = model.cpu().eval()
-    if progress is not None:
-        progress(1.0)
+    if job.progress is not None:
+        job.progress(1.0)
     return FitResult(model, time.perf_counter() - started, epochs_run, history)
 
 

@@ -24,16 +24,11 @@ __all__ = ["fit_spheres"]
 
 def fit_spheres(params: SpheresParams, job: FitJob) -> FitResult:
     """The covering of every URDF of the scene; the labels are not used (only checked)."""
-    kinematics, train, validation, progress = (
-        job.kinematics,
-        job.train,
-        job.validation,
-        job.progress,
-    )
+    train, validation = job.train, job.validation
     started = time.perf_counter()
     if job.context is None:
         raise InvalidInput("a spheres model needs the scene (its obstacles)")
-    check_splits(kinematics, train, validation)
+    check_splits(job.kinematics, train, validation)
     options = dataclasses.replace(FIT_PRESETS[params.fit], spheres=params.spheres, seed=params.seed)
     fits: dict[str, SphereModel] = {}
     for urdf in sorted({robot.urdf for robot in job.context.scene.robots}):
@@ -47,9 +42,11 @@ def fit_spheres(params: SpheresParams, job: FitJob) -> FitResult:
         {urdf: fit.to_dict() for urdf, fit in fits.items()},
         params.margin,
     )
-    head = SpheresHead(config, kinematics)
-    model = CollisionModel("spheres", FeatureMap(kinematics, "frames"), head, params.model_dump())
-    if progress is not None:
-        progress(1.0)
+    head = SpheresHead(config, job.kinematics)
+    model = CollisionModel(
+        "spheres", FeatureMap(job.kinematics, "frames"), head, params.model_dump()
+    )
+    if job.progress is not None:
+        job.progress(1.0)
     history = {urdf: {"fit_seconds": fit.fit_seconds} for urdf, fit in fits.items()}
     return FitResult(model.eval(), time.perf_counter() - started, 0, {"fits": history})
