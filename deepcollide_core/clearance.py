@@ -28,6 +28,7 @@ from deepcollide_core.linkpairs import PairLayout
 from deepcollide_core.scene import Scene
 from deepcollide_core.simulation import CollisionWorld, LabelOptions, Labels
 from deepcollide_core.spec import TrainingRequest
+from deepcollide_core.types import Closing
 
 __all__ = ["CLEARANCE_KINDS", "MAX_DISTANCE", "ClearanceWorld", "world_factory"]
 
@@ -39,7 +40,7 @@ MAX_DISTANCE = 0.15
 closer than twice the largest link radius (≈ 0.35 m), so this covers the useful range."""
 
 
-class ClearanceWorld:
+class ClearanceWorld(Closing):
     """A scene's PyBullet world that labels configurations with their pair distances.
 
     A `simulation.LabelWorld`: `label(q)` returns the usual labels plus `Labels.clearances`.
@@ -63,12 +64,6 @@ class ClearanceWorld:
 
     def close(self) -> None:
         self.world.close()
-
-    def __enter__(self) -> ClearanceWorld:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
     def clearances(self, q: np.ndarray) -> Clearances:
         """Candidate pairs of every row of `q` (n, dof) and their PyBullet signed distances."""

@@ -25,7 +25,6 @@ from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from multiprocessing import get_context
-from types import TracebackType
 from typing import Any
 
 import numpy as np
@@ -37,7 +36,7 @@ from deepcollide_core.sampling import BLOCK_SIZE, Split, label_dataset, label_ro
 from deepcollide_core.scene import Scene
 from deepcollide_core.simulation import CollisionWorld, LabelOptions, LabelWorld
 from deepcollide_core.spec import TERM_TOP_UP_FACTOR, DatasetSpec, TrainingRequest, resolve_scene
-from deepcollide_core.types import StrictModel
+from deepcollide_core.types import Closing, StrictModel
 
 __all__ = [
     "PARALLEL_MIN_ROWS",
@@ -160,7 +159,7 @@ def _worker_label_dataset(q: np.ndarray) -> Dataset:
     return label_dataset(_worker_world(), q)
 
 
-class Labeler:
+class Labeler(Closing):
     """PyBullet labels of one scene, spread over `workers` processes for big batches.
 
     A context manager: the pool starts with the first big batch and stops on exit.
@@ -180,17 +179,6 @@ class Labeler:
         self.world = open_world(scene, options)
         self.lower, self.upper = self.world.lower, self.world.upper
         self._pool: ProcessPoolExecutor | None = None
-
-    def __enter__(self) -> Labeler:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
 
     def close(self) -> None:
         if self._pool is not None:

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from types import TracebackType
 from typing import Protocol
 
 import numpy as np
@@ -24,6 +23,7 @@ import pybullet_data
 from deepcollide_core.dataset import Clearances
 from deepcollide_core.errors import InvalidInput
 from deepcollide_core.scene import BoxObstacle, Scene, SphereObstacle, resolve_urdf
+from deepcollide_core.types import Closing
 from deepcollide_core.urdf import parse_urdf
 
 __all__ = [
@@ -81,7 +81,7 @@ def term_names(num_robots: int, options: LabelOptions) -> list[str]:
     return names
 
 
-class CollisionWorld:
+class CollisionWorld(Closing):
     """A PyBullet world for one scene. Use as a context manager; it disconnects on exit."""
 
     def __init__(self, scene: Scene, options: LabelOptions | None = None, visual: bool = False):
@@ -167,17 +167,6 @@ class CollisionWorld:
                 physicsClientId=c,
             )
         )
-
-    def __enter__(self) -> CollisionWorld:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
 
     def close(self) -> None:
         if self.client >= 0 and pybullet.isConnected(self.client):

@@ -6,11 +6,12 @@ schema all mean the same thing by "a finite number" or "a device", without impor
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from abc import ABC, abstractmethod
+from typing import Annotated, Literal, Self
 
 from pydantic import BaseModel, ConfigDict, Field, Strict
 
-__all__ = ["Device", "FiniteFloat", "StrictModel"]
+__all__ = ["Closing", "Device", "FiniteFloat", "StrictModel"]
 
 FiniteFloat = Annotated[float, Strict(), Field(allow_inf_nan=False)]
 """A JSON number that is finite: no NaN, no infinity, no numeric strings, no booleans."""
@@ -23,3 +24,18 @@ class StrictModel(BaseModel):
     """Base for every request-facing model: unknown fields are an error, not ignored."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class Closing(ABC):
+    """A resource that holds a process, a connection or a simulator: `with` closes it on the
+    way out, whatever ends the block."""
+
+    @abstractmethod
+    def close(self) -> None:
+        """Release what the resource holds; safe to call twice."""
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -17,13 +17,13 @@ import io
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from types import TracebackType
 from typing import Any, Literal
 
 import httpx
 import numpy as np
 
 from deepcollide_core.spec import TrainingRequest
+from deepcollide_core.types import Closing
 
 JobInfo = dict[str, Any]
 """`{"job_id", "status", "stage", "progress", "model_id", "error"}`."""
@@ -64,7 +64,7 @@ class JobFailed(Exception):
         self.info = info
 
 
-class DeepCollideClient:
+class DeepCollideClient(Closing):
     """One connection pool to one server; use as a context manager or call `close()`.
 
     `http_client` injects a ready `httpx.Client` (for example Starlette's `TestClient`);
@@ -83,17 +83,6 @@ class DeepCollideClient:
         self._headers = {"X-API-Key": api_key} if api_key is not None else {}
         self._http = http_client if http_client is not None else httpx.Client(timeout=timeout)
         self._owns_http = http_client is None
-
-    def __enter__(self) -> DeepCollideClient:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        traceback: TracebackType | None,
-    ) -> None:
-        self.close()
 
     def close(self) -> None:
         if self._owns_http:

@@ -9,7 +9,6 @@ not load the model, torch's threads or PyBullet; its CPU time then excludes the 
 from __future__ import annotations
 
 import io
-from types import TracebackType
 from typing import Any
 
 import httpx
@@ -17,6 +16,7 @@ import numpy as np
 
 from deepcollide_core.errors import DeepCollideError
 from deepcollide_core.planners.edges import DEFAULT_RESOLUTION, EdgeChecker
+from deepcollide_core.types import Closing
 
 __all__ = ["RemoteEdges", "ServiceError"]
 
@@ -27,7 +27,7 @@ class ServiceError(DeepCollideError):
     """The service answered 4xx/5xx; the message carries its `detail`."""
 
 
-class RemoteEdges(EdgeChecker):
+class RemoteEdges(EdgeChecker, Closing):
     """A served model at one operating point (threshold | safety | verify), over HTTP.
 
     `http` injects a ready `httpx.Client` (Starlette's `TestClient` for an in-process app);
@@ -97,14 +97,3 @@ class RemoteEdges(EdgeChecker):
     def close(self) -> None:
         if self._owns_http:
             self._http.close()
-
-    def __enter__(self) -> RemoteEdges:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        traceback: TracebackType | None,
-    ) -> None:
-        self.close()

@@ -43,24 +43,47 @@ def run(main: Callable[[ThreadPoolExecutor], Coroutine[None, None, T]]) -> T:
         return asyncio.run(main(executor))
 
 
+class Passes(list[tuple[int, int]]):
+    """(requests, configurations) of each forward pass: the batcher's `on_batch`."""
+
+    def __call__(self, requests: int, configurations: int, _seconds: float) -> None:
+        self.append((requests, configurations))
+
+
+def make_batcher(
+    fn: Callable[[np.ndarray], np.ndarray],
+    executor: ThreadPoolExecutor,
+    batch: int,
+    wait: float,
+    queue: int = 10,
+    inline: int = 0,
+    on_batch: Callable[[int, int, float], None] | None = None,
+) -> MicroBatcher:
+    """A batcher of at most `batch` configurations a pass, waiting `wait` s for company, with
+    `queue` requests waiting at most and requests of up to `inline` configurations answered
+    inline when nothing waits."""
+    return MicroBatcher(
+        fn,
+        executor=executor,
+        max_batch_configurations=batch,
+        max_wait_s=wait,
+        max_queue_requests=queue,
+        max_inline_configurations=inline,
+        on_batch=on_batch,
+    )
+
+
 def rows(n: int, seed: int) -> np.ndarray:
     return np.random.default_rng(seed).normal(size=(n, 3)).astype(np.float32)
 
 
 def test_concurrent_requests_share_one_pass_and_get_their_own_rows() -> None:
     recorder = Recorder()
-    observed: list[tuple[int, int]] = []
+    observed = Passes()
     inputs = [rows(n, seed) for seed, n in enumerate([1, 4, 2, 7, 3])]
 
     async def main(executor: ThreadPoolExecutor) -> list[np.ndarray]:
-        batcher = MicroBatcher(
-            recorder,
-            executor=executor,
-            max_batch_configurations=1000,
-            max_wait_s=0.2,
-            max_queue_requests=100,
-            on_batch=lambda requests, configs, _s: observed.append((requests, configs)),
-        )
+        batcher = make_batcher(recorder, executor, 1000, 0.2, queue=100, on_batch=observed)
         results = await asyncio.gather(*(batcher.submit(q) for q in inputs))
         await batcher.close()
         assert all(r.batch_requests == 5 for r in results)
@@ -78,13 +101,7 @@ def test_batches_stop_at_the_configuration_cap_and_big_requests_run_alone() -> N
     inputs = [rows(3, 0), rows(3, 1), rows(3, 2), rows(10, 3), rows(3, 4)]
 
     async def main(executor: ThreadPoolExecutor) -> list[np.ndarray]:
-        batcher = MicroBatcher(
-            recorder,
-            executor=executor,
-            max_batch_configurations=7,
-            max_wait_s=0.2,
-            max_queue_requests=100,
-        )
+        batcher = make_batcher(recorder, executor, 7, 0.2, queue=100)
         results = await asyncio.gather(*(batcher.submit(q) for q in inputs))
         await batcher.close()
         return [r.values for r in results]
@@ -97,13 +114,7 @@ def test_batches_stop_at_the_configuration_cap_and_big_requests_run_alone() -> N
 
 def test_a_full_batch_does_not_wait_for_the_deadline() -> None:
     async def main(executor: ThreadPoolExecutor) -> float:
-        batcher = MicroBatcher(
-            score,
-            executor=executor,
-            max_batch_configurations=4,
-            max_wait_s=30.0,
-            max_queue_requests=10,
-        )
+        batcher = make_batcher(score, executor, 4, 30.0)
         started = time.perf_counter()
         await batcher.submit(rows(4, 0))
         elapsed = time.perf_counter() - started
@@ -118,13 +129,7 @@ def test_a_full_queue_is_refused_and_later_requests_succeed() -> None:
     recorder = Recorder(gate)
 
     async def main(executor: ThreadPoolExecutor) -> None:
-        batcher = MicroBatcher(
-            recorder,
-            executor=executor,
-            max_batch_configurations=1,
-            max_wait_s=0.0,
-            max_queue_requests=2,
-        )
+        batcher = make_batcher(recorder, executor, 1, 0.0, queue=2)
         first = asyncio.ensure_future(batcher.submit(rows(1, 0)))
         await asyncio.sleep(0)  # let it enqueue
         while batcher.queued:  # the first request leaves the queue and blocks at the gate
@@ -162,13 +167,7 @@ def test_a_failing_pass_fails_only_its_own_batch() -> None:
     flaky = FailsOnce()
 
     async def main(executor: ThreadPoolExecutor) -> None:
-        batcher = MicroBatcher(
-            flaky,
-            executor=executor,
-            max_batch_configurations=100,
-            max_wait_s=0.05,
-            max_queue_requests=10,
-        )
+        batcher = make_batcher(flaky, executor, 100, 0.05)
         failed = await asyncio.gather(
             batcher.submit(rows(2, 0)), batcher.submit(rows(2, 1)), return_exceptions=True
         )
@@ -183,13 +182,7 @@ def test_a_failing_pass_fails_only_its_own_batch() -> None:
 
 def test_close_finishes_queued_requests_then_refuses() -> None:
     async def main(executor: ThreadPoolExecutor) -> None:
-        batcher = MicroBatcher(
-            score,
-            executor=executor,
-            max_batch_configurations=2,
-            max_wait_s=10.0,
-            max_queue_requests=10,
-        )
+        batcher = make_batcher(score, executor, 2, 10.0)
         pending = [asyncio.ensure_future(batcher.submit(rows(1, i))) for i in range(5)]
         await asyncio.sleep(0)
         await batcher.close()
@@ -203,13 +196,7 @@ def test_close_finishes_queued_requests_then_refuses() -> None:
 
 def test_a_caller_that_goes_away_does_not_disturb_the_others() -> None:
     async def main(executor: ThreadPoolExecutor) -> None:
-        batcher = MicroBatcher(
-            score,
-            executor=executor,
-            max_batch_configurations=100,
-            max_wait_s=0.05,
-            max_queue_requests=10,
-        )
+        batcher = make_batcher(score, executor, 100, 0.05)
         leaving = asyncio.ensure_future(batcher.submit(rows(3, 0)))
         staying = asyncio.ensure_future(batcher.submit(rows(2, 1)))
         await asyncio.sleep(0)
@@ -230,13 +217,7 @@ def test_pool_creates_once_per_key_and_owner_and_removes_by_predicate() -> None:
         def factory(name: str) -> Callable[[], MicroBatcher]:
             def make() -> MicroBatcher:
                 created.append(name)
-                return MicroBatcher(
-                    score,
-                    executor=executor,
-                    max_batch_configurations=10,
-                    max_wait_s=0.0,
-                    max_queue_requests=10,
-                )
+                return make_batcher(score, executor, 10, 0.0)
 
             return make
 
@@ -275,13 +256,7 @@ def test_any_arrival_order_answers_each_request_with_its_own_rows(
     inputs = [rows(n, seed) for seed, n in enumerate(sizes)]
 
     async def main(executor: ThreadPoolExecutor) -> list[np.ndarray]:
-        batcher = MicroBatcher(
-            score,
-            executor=executor,
-            max_batch_configurations=cap,
-            max_wait_s=0.002,
-            max_queue_requests=100,
-        )
+        batcher = make_batcher(score, executor, cap, 0.002, queue=100)
 
         async def one(q: np.ndarray, delay: float) -> np.ndarray:
             await asyncio.sleep(delay)
@@ -310,19 +285,12 @@ class ThreadRecorder(Recorder):
 
 def test_a_small_request_alone_is_answered_inline_as_a_batch_of_its_own() -> None:
     recorder = ThreadRecorder()
-    observed: list[tuple[int, int]] = []
+    observed = Passes()
     q = rows(3, 0)
 
     async def main(executor: ThreadPoolExecutor) -> None:
-        batcher = MicroBatcher(
-            recorder,
-            executor=executor,
-            max_batch_configurations=100,
-            max_wait_s=30.0,  # a batched request would wait this long for company
-            max_queue_requests=10,
-            max_inline_configurations=3,
-            on_batch=lambda requests, configs, _s: observed.append((requests, configs)),
-        )
+        # a batched request would wait 30 s for company
+        batcher = make_batcher(recorder, executor, 100, 30.0, inline=3, on_batch=observed)
         result = await batcher.submit(q, alone=True)
         np.testing.assert_array_equal(result.values, score(q))
         assert (result.queue_wait_s, result.batch_requests, result.batch_configurations) == (
@@ -346,14 +314,7 @@ def test_inline_needs_the_caller_alone_a_small_request_and_an_idle_batcher() -> 
     recorder.gate = gate
 
     async def main(executor: ThreadPoolExecutor) -> None:
-        batcher = MicroBatcher(
-            recorder,
-            executor=executor,
-            max_batch_configurations=100,
-            max_wait_s=0.0,
-            max_queue_requests=10,
-            max_inline_configurations=3,
-        )
+        batcher = make_batcher(recorder, executor, 100, 0.0, inline=3)
         gate.set()
         await batcher.submit(rows(4, 0), alone=True)  # over the inline cap
         await batcher.submit(rows(1, 1), alone=False)  # others are in flight
@@ -378,14 +339,7 @@ def test_an_inline_failure_is_the_callers_and_the_batcher_goes_on() -> None:
     flaky = FailsOnce()
 
     async def main(executor: ThreadPoolExecutor) -> None:
-        batcher = MicroBatcher(
-            flaky,
-            executor=executor,
-            max_batch_configurations=100,
-            max_wait_s=0.0,
-            max_queue_requests=10,
-            max_inline_configurations=10,
-        )
+        batcher = make_batcher(flaky, executor, 100, 0.0, inline=10)
         with pytest.raises(RuntimeError, match="fell over"):
             await batcher.submit(rows(2, 0), alone=True)
         ok = await batcher.submit(rows(2, 1), alone=True)
@@ -402,14 +356,7 @@ def test_a_request_alone_joins_a_batch_that_waits_for_company() -> None:
     recorder = ThreadRecorder()
 
     async def main(executor: ThreadPoolExecutor) -> None:
-        batcher = MicroBatcher(
-            recorder,
-            executor=executor,
-            max_batch_configurations=100,
-            max_wait_s=0.2,
-            max_queue_requests=10,
-            max_inline_configurations=10,
-        )
+        batcher = make_batcher(recorder, executor, 100, 0.2, inline=10)
         waiting = asyncio.ensure_future(batcher.submit(rows(1, 0)))
         await asyncio.sleep(0)  # queued: its batch is open
         joined = await batcher.submit(rows(2, 1), alone=True)
@@ -424,14 +371,7 @@ def test_a_request_alone_too_large_for_inline_opens_a_batch_that_waits_for_nobod
     recorder = ThreadRecorder()
 
     async def main(executor: ThreadPoolExecutor) -> float:
-        batcher = MicroBatcher(
-            recorder,
-            executor=executor,
-            max_batch_configurations=100,
-            max_wait_s=30.0,
-            max_queue_requests=10,
-            max_inline_configurations=1,
-        )
+        batcher = make_batcher(recorder, executor, 100, 30.0, inline=1)
         started = time.perf_counter()
         result = await batcher.submit(rows(2, 0), alone=True)
         elapsed = time.perf_counter() - started
