@@ -29,6 +29,7 @@ to docs/figures/obstacle-scaling.png.
     python benchmarks/precision.py                       # ~40 min on 2 cores
     python benchmarks/precision.py --models "deepcollide-links, default dataset"  # one row
     python benchmarks/precision.py --obstacles 10 25 60  # + ~10 min
+    python benchmarks/precision.py --reuse               # the models already trained: re-measure
     python benchmarks/precision.py --hidden 128 --models "deepcollide-links, 30k labels" \
         "deepcollide-links, 30k labels, hidden 128"     # narrower pair networks
 """
@@ -348,15 +349,23 @@ def main(argv: list[str] | None = None) -> int:
         default=[],
         help="also offer links rows with pair networks this wide (name them in --models)",
     )
+    parser.add_argument(
+        "--reuse",
+        action="store_true",
+        help="take a model of exactly the same request from the registry instead of training "
+        "it again (to re-measure an earlier run's models on an idle machine)",
+    )
     args = parser.parse_args(argv)
     registry = Registry(OUT / "registry")
+    listed = registry.list_models() if args.reuse else []
+    earlier = {m.request.model_dump_json(): m.model_id for m in listed}
     trained: dict[str, list[str]] = {}
     for seed in args.seeds:
         for name, request in requests(seed, hidden=tuple(args.hidden)).items():
             if name not in args.models:
                 continue
             began = time.perf_counter()
-            model_id = run_training(request, registry)
+            model_id = earlier.get(request.model_dump_json()) or run_training(request, registry)
             trained.setdefault(name, []).append(model_id)
             accuracy = registry.get_manifest(model_id).evaluation.accuracy or 0.0
             seconds = time.perf_counter() - began

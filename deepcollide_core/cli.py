@@ -39,6 +39,13 @@ from deepcollide_core.sampling import uniform
 from deepcollide_core.scene import Arrangement, GenerateSpec, Scene, generate_scene
 from deepcollide_core.simulation import CollisionWorld, LabelOptions
 from deepcollide_core.spec import GeneratedScene, TrainingRequest, resolve_scene
+from deepcollide_core.spheres import (
+    FIT_PRESETS,
+    SHIPPED_COVERINGS,
+    SHIPPED_URDFS,
+    fit_sphere_model,
+    write_fit,
+)
 from deepcollide_core.uploads import check_upload, complete_request
 
 __all__ = [
@@ -47,6 +54,7 @@ __all__ = [
     "RegistryOption",
     "app",
     "console",
+    "coverings",
     "evaluate",
     "label",
     "load_scene",
@@ -376,6 +384,24 @@ def evaluate(
         f"{torch.get_num_threads()} torch threads) median of {TIMING_REPEATS} runs, PyBullet "
         f"(one thread) median of 3; speed-up {pybullet_seconds / model_seconds:.1f}x"
     )
+
+
+@app.command()
+def coverings(
+    urdfs: Annotated[
+        list[str] | None, typer.Argument(help="pybullet_data URDFs (default: the shipped ones).")
+    ] = None,
+    out: Annotated[Path, typer.Option(help="Where the fits go.")] = SHIPPED_COVERINGS,
+    preset: Annotated[str, typer.Option(help="`spheres.FIT_PRESETS` name.")] = "full",
+) -> None:
+    """Fit the sphere coverings of URDFs into OUT (default: the package's shipped fits, which
+    `load_or_fit` takes before fitting; rerun after a pybullet_data or fitting change)."""
+    if preset not in FIT_PRESETS:
+        raise InvalidInput(f"preset {preset!r} is not one of {sorted(FIT_PRESETS)}")
+    for urdf in urdfs or SHIPPED_URDFS:
+        model = fit_sphere_model(urdf, FIT_PRESETS[preset])
+        path = write_fit(model, out)
+        console.print(f"{urdf}: {len(model.links)} links in {model.fit_seconds:.0f} s → {path}")
 
 
 @app.command()

@@ -314,10 +314,13 @@ class LinksParams(StrictModel):
     batch_size: Annotated[int, Strict(), Field(ge=8, le=65_536)] = 1024
     learning_rate: Annotated[FiniteFloat, Field(gt=0.0, le=10.0)] = 2e-3
     bfloat16: bool = True
-    spheres: Literal["quick", "full", "none"] = "quick"
+    spheres: Literal["quick", "full", "none"] = "full"
     """The certified mid-phase's sphere coverings (`spheres.FIT_PRESETS`, fitted once per URDF
-    and cached in the registry): the networks answer only the pairs they leave ambiguous.
-    "none" sends every candidate pair to the networks."""
+    and cached in the registry; the package ships the full fits of its robots): the networks
+    answer only the pairs they leave ambiguous, and a configuration they prove free answers
+    free at every safety level, so the tighter full fit keeps more free space (the sphere
+    checker's own fit: a certified answer is never below its TNR at margin 0). "none" sends
+    every candidate pair to the networks."""
     far_fraction: Annotated[FiniteFloat, Field(gt=0.0, le=1.0)] = 1.0
     """Share of the pairs farther than 2 cm from contact each epoch visits (weighted up to
     match); the pairs near contact are visited every epoch (training/links.py `focus`)."""

@@ -3,7 +3,8 @@
 `fit_sphere_model` covers every link of a URDF (its PyBullet convex hulls) once: an OUTER set
 that contains the link, so at margin 0 the checker never misses a contact PyBullet reports,
 and an INNER set inside it, so an inner overlap is a certain contact. `load_or_fit` caches the
-fit as JSON under a key made of the URDF's content hash and the fit options.
+fit as JSON under a key made of the URDF's content hash and the fit options; the package
+ships the fits of the robots the generator and the examples use (`SHIPPED_COVERINGS`).
 
 `SphereChecker` answers a scene's configurations in batches with the paper's label rule
 (README: robot–obstacle and robot–robot, no self-collision, no floor). Per scene it keeps
@@ -45,6 +46,8 @@ from deepcollide_core.urdf import JointSpec, parse_urdf
 __all__ = [
     "FIT_PRESETS",
     "FORMAT_VERSION",
+    "SHIPPED_COVERINGS",
+    "SHIPPED_URDFS",
     "SphereChecker",
     "SphereModel",
     "SphereResult",
@@ -52,9 +55,15 @@ __all__ = [
     "fit_sphere_model",
     "load_or_fit",
     "urdf_content_hash",
+    "write_fit",
 ]
 
 FORMAT_VERSION = 1
+SHIPPED_COVERINGS = Path(__file__).parent / "geometry" / "coverings"
+"""Fits the package ships (`SHIPPED_URDFS` at the `full` preset, `deepcollide coverings`
+writes them): a scene of those robots trains without fitting first (≈ 40 s a Kuka on two
+cores). `load_or_fit` takes one only if its key, URDF content hash and options all match."""
+SHIPPED_URDFS = ("kuka_iiwa/model.urdf", "franka_panda/panda.urdf")
 FIT_PRESETS: dict[str, FitOptions] = {
     "full": FitOptions(),
     "quick": FitOptions(
@@ -166,27 +175,43 @@ def fit_sphere_model(urdf: str, options: FitOptions | None = None) -> SphereMode
 
 
 def load_or_fit(urdf: str, directory: Path, options: FitOptions | None = None) -> SphereModel:
-    """The fit for `urdf` from `directory/<key>.json`, fitted and written there when missing.
+    """The fit for `urdf` from `directory/<key>.json`; when missing there, the package's own
+    fit of that key (`SHIPPED_COVERINGS`) or a new one, written there.
 
     A file that does not parse or belongs to other content is refitted and replaced: the key
     already names the content, so a mismatch can only be a damaged or hand-edited file.
     """
     options = options or FitOptions()
     urdf_hash = urdf_content_hash(urdf)
-    path = directory / f"{cache_key(urdf_hash, options)}.json"
-    if path.is_file():
-        try:
-            model = SphereModel.from_dict(json.loads(path.read_text()))
-            if model.urdf_hash == urdf_hash and model.options == options:
-                return model
-        except (json.JSONDecodeError, IncompatibleModel):
-            pass
-    model = fit_sphere_model(urdf, options)
+    name = f"{cache_key(urdf_hash, options)}.json"
+    cached = _read_fit(directory / name, urdf_hash, options)
+    if cached is not None:
+        return cached
+    shipped = _read_fit(SHIPPED_COVERINGS / name, urdf_hash, options)
+    model = shipped or fit_sphere_model(urdf, options)
+    write_fit(model, directory)
+    return model
+
+
+def write_fit(model: SphereModel, directory: Path) -> Path:
+    """`model` as `directory/<its key>.json`, atomically: concurrent readers see the old file
+    or the whole new one."""
+    path = directory / f"{cache_key(model.urdf_hash, model.options)}.json"
     directory.mkdir(parents=True, exist_ok=True)
     partial = path.with_suffix(f".{os.getpid()}.tmp")
     partial.write_text(json.dumps(model.to_dict()))
-    partial.replace(path)  # atomic: concurrent readers see the old file or the whole new one
-    return model
+    partial.replace(path)
+    return path
+
+
+def _read_fit(path: Path, urdf_hash: str, options: FitOptions) -> SphereModel | None:
+    if not path.is_file():
+        return None
+    try:
+        model = SphereModel.from_dict(json.loads(path.read_text()))
+    except (json.JSONDecodeError, IncompatibleModel):
+        return None
+    return model if model.urdf_hash == urdf_hash and model.options == options else None
 
 
 @dataclass

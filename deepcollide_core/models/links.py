@@ -29,6 +29,7 @@ of `CLEARANCE_UNIT`, which decides.
 from __future__ import annotations
 
 import math
+import sys
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any, Literal
 
@@ -485,6 +486,8 @@ def proven_colliding(row: torch.Tensor, ub: torch.Tensor, configurations: int) -
 def clearance_of_probability(probability: float) -> float:
     """The clearance margin (metres) a probability threshold means for a model whose logit is
     −clearance / `LOGIT_METRES` (this kind and `spheres`): a threshold p calls a configuration
-    colliding when its predicted clearance is below the margin."""
-    p = min(max(probability, 1e-12), 1 - 1e-12)
+    colliding when its predicted clearance is below the margin. Only 0 and 1 are clipped
+    (to the nearest probabilities a float64 logit exists for): a certified threshold can lie
+    far below 1e-12 when a model's positives all sit deep in their coverings."""
+    p = min(max(probability, sys.float_info.min), 1 - sys.float_info.epsilon)
     return -LOGIT_METRES * math.log(p / (1 - p))

@@ -11,8 +11,10 @@ from typer.testing import CliRunner
 
 from deepcollide_core.cli import app, main
 from deepcollide_core.dataset import Dataset
+from deepcollide_core.geometry.fitting import FitOptions
 from deepcollide_core.registry import Registry
 from deepcollide_core.simulation import CollisionWorld
+from deepcollide_core.spheres import FIT_PRESETS, SphereModel, load_or_fit
 from deepcollide_core.uploads import joint_limits
 from tests.helpers import one_arm_scene, tiny_request
 
@@ -136,3 +138,22 @@ def test_train_from_your_own_labels(tmp_path: Path, capsys: pytest.CaptureFixtur
     assert manifest.sizes.test == 60  # 15 % of the 400 rows held out
     code, err = run_main(capsys, "evaluate", manifest.model_id, "--registry", str(registry))
     assert code == 2 and "uploaded labels" in err
+
+
+def test_coverings_fits_into_a_directory_that_load_or_fit_then_reads(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    result = runner.invoke(
+        app, ["coverings", "kuka_iiwa/model.urdf", "--out", str(tmp_path), "--preset", "quick"]
+    )
+    assert result.exit_code == 0, result.output
+    (written,) = tmp_path.glob("spheres-*.json")
+
+    def no_fit(urdf: str, options: FitOptions | None = None) -> SphereModel:
+        raise AssertionError("refitted what the command wrote")
+
+    monkeypatch.setattr("deepcollide_core.spheres.fit_sphere_model", no_fit)
+    model = load_or_fit("kuka_iiwa/model.urdf", tmp_path, FIT_PRESETS["quick"])
+    assert written.name == f"{model.key}.json" and len(model.links) == 8
+    refused = runner.invoke(app, ["coverings", "--out", str(tmp_path), "--preset", "fine"])
+    assert refused.exit_code != 0 and "not one of" in str(refused.exception)

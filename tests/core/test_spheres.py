@@ -43,6 +43,7 @@ from deepcollide_core.scene import (
 from deepcollide_core.simulation import CollisionWorld
 from deepcollide_core.spheres import (
     FIT_PRESETS,
+    SHIPPED_URDFS,
     SphereChecker,
     SphereModel,
     cache_key,
@@ -153,12 +154,14 @@ def test_hulls_sit_where_pybullet_collides_them() -> None:
     assert checked == 2 * 8 * 3
 
 
-def test_outer_covering_contains_every_hull_point(model: SphereModel) -> None:
+def assert_outer_covers(urdf: str, model: SphereModel) -> None:
     """Fresh samples of every hull (surface pushed out by PyBullet's margin, interior,
     vertices) are inside the union; 2 mm thinner spheres would miss some."""
     rng = np.random.default_rng(11)
-    for geometry, spheres in zip(link_geometries(resolve_urdf(KUKA)), model.links, strict=True):
+    for geometry, spheres in zip(link_geometries(resolve_urdf(urdf)), model.links, strict=True):
         hulls = [piece.outer for piece in geometry.pieces]
+        if not hulls:
+            continue
         surface = [h.sample_surface(rng, 20000) for h in hulls]
         pushed = [
             s
@@ -175,13 +178,43 @@ def test_outer_covering_contains_every_hull_point(model: SphereModel) -> None:
         assert bound.max() <= spheres.bound_radius + 1e-12
 
 
-def test_inner_spheres_lie_inside_the_hull(model: SphereModel) -> None:
-    for geometry, spheres in zip(link_geometries(resolve_urdf(KUKA)), model.links, strict=True):
+def assert_inner_inside(urdf: str, model: SphereModel) -> None:
+    for geometry, spheres in zip(link_geometries(resolve_urdf(urdf)), model.links, strict=True):
+        if not geometry.pieces:
+            continue
         depth = np.max(
             [-p.inner.plane_value(spheres.inner_centres) for p in geometry.pieces], axis=0
         )
         assert (spheres.inner_radii <= depth).all()
         assert spheres.inner_fill > 0.5 and spheres.inner_radii.min() > 0
+
+
+def test_outer_covering_contains_every_hull_point(model: SphereModel) -> None:
+    assert_outer_covers(KUKA, model)
+
+
+def test_inner_spheres_lie_inside_the_hull(model: SphereModel) -> None:
+    assert_inner_inside(KUKA, model)
+
+
+@pytest.mark.parametrize("urdf", SHIPPED_URDFS)
+def test_a_shipped_robot_is_not_fitted_again_and_its_fit_covers_it(
+    urdf: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A registry without a fit of a robot the package ships takes the package's (its key,
+    content hash and options match today's pybullet_data), writes it into the registry, and it
+    is a covering like a fresh one; after a pybullet_data change this fails until
+    `deepcollide coverings` refits them."""
+
+    def no_fit(urdf: str, options: FitOptions | None = None) -> SphereModel:
+        raise AssertionError(f"fitted {urdf}, which the package ships")
+
+    monkeypatch.setattr("deepcollide_core.spheres.fit_sphere_model", no_fit)
+    shipped = load_or_fit(urdf, tmp_path, FIT_PRESETS["full"])
+    assert (tmp_path / f"{shipped.key}.json").is_file()
+    assert shipped.urdf_hash == urdf_content_hash(urdf) and shipped.options == FitOptions()
+    assert_outer_covers(urdf, shipped)
+    assert_inner_inside(urdf, shipped)
 
 
 def test_outer_checker_misses_no_pybullet_collision(

@@ -41,6 +41,7 @@ from deepcollide_core.scene import resolve_urdf
 from deepcollide_core.segments import SegmentAnswer, interpolate, summarise
 from deepcollide_core.simulation import CollisionWorld
 from deepcollide_core.spec import DatasetSpec, TrainingRequest
+from deepcollide_core.spheres import SphereChecker, load_or_fit
 from deepcollide_core.termmargins import calibration_parts, proven_colliding_rows
 from deepcollide_core.training.links import focus
 from tests.helpers import two_arm_scene
@@ -448,6 +449,31 @@ def test_operating_points_are_certified_on_the_unproven_positives(
         )
         assert extra["proven_positives"] == int(proven.sum())
         assert extra["tpr_lower_bound"] >= point.target_tpr
+
+
+def test_what_the_sphere_checker_calls_free_is_free_at_every_safety_level(
+    trained: tuple[Registry, str],
+) -> None:
+    """The mid-phase's coverings are the sphere checker's own full fit, and a pair they prove
+    free answers free whatever the level's threshold and term margins: so the certified answer
+    keeps at least the free space the sphere checker at margin 0 keeps, on any rows."""
+    registry, model_id = trained
+    manifest = registry.get_manifest(model_id)
+    scene = registry.get_scene(manifest.scene_id)
+    urdfs = {robot.urdf for robot in scene.robots}
+    checker = SphereChecker(scene, {u: load_or_fit(u, registry.geometry_dir) for u in urdfs})
+    _, _, q = _uniform_rows(registry, model_id, seed=5)
+    with torch.inference_mode():
+        sphere_free = ~checker(q.double()).collision.cpu().numpy()
+    assert 0.1 < sphere_free.mean() < 0.9
+    predictor = Predictor.load(registry, model_id, "cpu")
+    for point in manifest.evaluation.operating_points:
+        if point.threshold is None:
+            continue
+        probability = predictor.predict_proba(q.numpy(), margined=True)
+        called = probability >= predictor.threshold_for(point.target_tpr, None)
+        assert not called[sphere_free].any(), point.target_tpr
+    predictor.close()
 
 
 def test_focus_visits_every_near_pair_and_weights_the_thinned_far_ones() -> None:
