@@ -7,7 +7,7 @@ schema all mean the same thing by "a finite number" or "a device", without impor
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from typing import Annotated, Literal, Self
+from typing import Annotated, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, Strict
 
@@ -26,6 +26,9 @@ class StrictModel(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
+_Resource = TypeVar("_Resource", bound="Closing")
+
+
 class Closing(ABC):
     """A resource that holds a process, a connection or a simulator: `with` closes it on the
     way out, whatever ends the block."""
@@ -34,7 +37,7 @@ class Closing(ABC):
     def close(self) -> None:
         """Release what the resource holds; safe to call twice."""
 
-    def __enter__(self) -> Self:
+    def __enter__(self: _Resource) -> _Resource:
         return self
 
     def __exit__(self, *exc: object) -> None:
