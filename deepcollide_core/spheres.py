@@ -174,9 +174,12 @@ def fit_sphere_model(urdf: str, options: FitOptions | None = None) -> SphereMode
     )
 
 
-def load_or_fit(urdf: str, directory: Path, options: FitOptions | None = None) -> SphereModel:
+def load_or_fit(
+    urdf: str, directory: Path | None, options: FitOptions | None = None
+) -> SphereModel:
     """The fit for `urdf` from `directory/<key>.json`; when missing there, the package's own
-    fit of that key (`SHIPPED_COVERINGS`) or a new one, written there.
+    fit of that key (`SHIPPED_COVERINGS`) or a new one, written there (`directory` None: no
+    cache, the shipped fit or a new one).
 
     A file that does not parse or belongs to other content is refitted and replaced: the key
     already names the content, so a mismatch can only be a damaged or hand-edited file.
@@ -184,12 +187,13 @@ def load_or_fit(urdf: str, directory: Path, options: FitOptions | None = None) -
     options = options or FitOptions()
     urdf_hash = urdf_content_hash(urdf)
     name = f"{cache_key(urdf_hash, options)}.json"
-    cached = _read_fit(directory / name, urdf_hash, options)
+    cached = None if directory is None else _read_fit(directory / name, urdf_hash, options)
     if cached is not None:
         return cached
     shipped = _read_fit(SHIPPED_COVERINGS / name, urdf_hash, options)
     model = shipped or fit_sphere_model(urdf, options)
-    write_fit(model, directory)
+    if directory is not None:
+        write_fit(model, directory)
     return model
 
 

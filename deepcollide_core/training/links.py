@@ -44,7 +44,7 @@ from deepcollide_core.models.links import (
 )
 from deepcollide_core.scene import Scene
 from deepcollide_core.spec import LinksParams
-from deepcollide_core.spheres import FIT_PRESETS, SphereModel, fit_sphere_model, load_or_fit
+from deepcollide_core.spheres import FIT_PRESETS, SphereModel, load_or_fit
 from deepcollide_core.training.context import FitJob
 from deepcollide_core.training.loop import (
     BestState,
@@ -251,10 +251,9 @@ def _coverings(params: LinksParams, scene: Scene, cache: Path | None) -> dict[st
     if params.spheres == "none":
         return {}
     options = FIT_PRESETS[params.spheres]
-    urdfs = sorted({robot.urdf for robot in scene.robots})
-    if cache is None:
-        return {urdf: fit_sphere_model(urdf, options) for urdf in urdfs}
-    return {urdf: load_or_fit(urdf, cache, options) for urdf in urdfs}
+    return {
+        urdf: load_or_fit(urdf, cache, options) for urdf in sorted({r.urdf for r in scene.robots})
+    }
 
 
 def _fit_net(

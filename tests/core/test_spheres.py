@@ -213,6 +213,8 @@ def test_a_shipped_robot_is_not_fitted_again_and_its_fit_covers_it(
     shipped = load_or_fit(urdf, tmp_path, FIT_PRESETS["full"])
     assert (tmp_path / f"{shipped.key}.json").is_file()
     assert shipped.urdf_hash == urdf_content_hash(urdf) and shipped.options == FitOptions()
+    uncached = load_or_fit(urdf, None, FIT_PRESETS["full"])  # no registry: still not fitted
+    assert uncached.to_dict() == shipped.to_dict()
     assert_outer_covers(urdf, shipped)
     assert_inner_inside(urdf, shipped)
 
