@@ -33,7 +33,8 @@ counts (`--threads`, default 1); PyBullet and Coal run on one thread. OMPL's ran
 fixed (`OMPL_SEED`), so a run repeats up to where the CPU-time budget cuts it.
 
 The models come from the shared registry (benchmarks/out/registry): precision.py's are reused,
-missing ones trained here. `--quick` trains its own small ones (3k labels, the quick sphere fit).
+missing ones trained here. `--quick` trains its own small ones (3k labels; the spheres kind at
+the quick fit).
 
     python benchmarks/planning.py             # seeds 0–2, 30 queries, 5 s: ~1.5 h on 2 cores
                                               # (+ training the models precision.py has not)
@@ -130,7 +131,8 @@ class Timed(EdgeChecker):
 
 def model_requests(seed: int, quick: bool) -> dict[str, TrainingRequest]:
     """The default model and the spheres checker of a seed: precision.py's rows, or with
-    `quick` small ones (3k labels, the quick sphere fit) that train in about a minute."""
+    `quick` small ones (3k labels; the spheres kind at the quick fit) that train in about a
+    minute."""
     if not quick:
         rows = precision_requests(seed)
         return {name: rows[row] for name, row in MODELS.items()}

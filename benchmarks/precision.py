@@ -26,9 +26,9 @@ per configuration on the same test rows in the same run.
 count, the spheres checker and PyBullet, µs per configuration at batch 5 000 and 20, plotted
 to docs/figures/obstacle-scaling.png.
 
-    python benchmarks/precision.py                       # ~40 min on 2 cores
+    python benchmarks/precision.py                       # ~15 min on 2 cores
     python benchmarks/precision.py --models "deepcollide-links, default dataset"  # one row
-    python benchmarks/precision.py --obstacles 10 25 60  # + ~10 min
+    python benchmarks/precision.py --obstacles 10 25 60  # + ~3 min (17.7 min in all, 67d8656)
     python benchmarks/precision.py --reuse               # the models already trained: re-measure
     python benchmarks/precision.py --hidden 128 --models "deepcollide-links, 30k labels" \
         "deepcollide-links, 30k labels, hidden 128"     # narrower pair networks
