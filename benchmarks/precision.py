@@ -29,6 +29,7 @@ to docs/figures/obstacle-scaling.png.
     python benchmarks/precision.py                       # ~15 min on 2 cores
     python benchmarks/precision.py --models "deepcollide-links, default dataset"  # one row
     python benchmarks/precision.py --obstacles 10 25 60  # + ~3 min (17.7 min in all, 67d8656)
+    python benchmarks/precision.py --urdf franka_panda/panda.urdf   # three Pandas instead
     python benchmarks/precision.py --reuse               # the models already trained: re-measure
     python benchmarks/precision.py --hidden 128 --models "deepcollide-links, 30k labels" \
         "deepcollide-links, 30k labels, hidden 128"     # narrower pair networks
@@ -64,6 +65,7 @@ from deepcollide_core.models.links import with_term_margins
 from deepcollide_core.pipeline import PYBULLET_TIMING_ROWS, label_request, run_training
 from deepcollide_core.predictor import Predictor
 from deepcollide_core.registry import Registry
+from deepcollide_core.scene import DEFAULT_URDF
 from deepcollide_core.simulation import CollisionWorld
 from deepcollide_core.spec import TrainingRequest
 from deepcollide_core.termmargins import calibration_parts
@@ -77,11 +79,11 @@ measured on (the rare arm-pair terms have a few hundred positives there)."""
 
 
 def requests(
-    seed: int, obstacles: int = 25, hidden: tuple[int, ...] = ()
+    seed: int, obstacles: int = 25, hidden: tuple[int, ...] = (), urdf: str = DEFAULT_URDF
 ) -> dict[str, TrainingRequest]:
     """The rows of the table for one scene; `hidden`: also the links rows with pair networks
-    of these widths (the default is 256)."""
-    scene = {"generate": {"robots": 3, "obstacles": obstacles, "seed": seed}}
+    of these widths (the default is 256); `urdf`: the arms (the paper's Kuka by default)."""
+    scene = {"generate": {"robots": 3, "obstacles": obstacles, "seed": seed, "urdf": urdf}}
     paper = {"train": 30_000, "test": 5_000, "seed": seed}
     rows = {
         "deepcollide-links, 30k labels": TrainingRequest.model_validate(
@@ -350,6 +352,12 @@ def main(argv: list[str] | None = None) -> int:
         help="also offer links rows with pair networks this wide (name them in --models)",
     )
     parser.add_argument(
+        "--urdf",
+        default=DEFAULT_URDF,
+        help="the arms of the generated scenes (pybullet_data path); another robot's table "
+        "goes to precision-<its folder>.md/.json",
+    )
+    parser.add_argument(
         "--reuse",
         action="store_true",
         help="take a model of exactly the same request from the registry instead of training "
@@ -361,7 +369,7 @@ def main(argv: list[str] | None = None) -> int:
     earlier = {m.request.model_dump_json(): m.model_id for m in listed}
     trained: dict[str, list[str]] = {}
     for seed in args.seeds:
-        for name, request in requests(seed, hidden=tuple(args.hidden)).items():
+        for name, request in requests(seed, hidden=tuple(args.hidden), urdf=args.urdf).items():
             if name not in args.models:
                 continue
             began = time.perf_counter()
@@ -397,7 +405,8 @@ def main(argv: list[str] | None = None) -> int:
         scaled, results["scaling"] = scaling(registry, args.obstacles)
         text += "\n\n" + scaled
     args.train, args.test = "30 000 / default", 5_000
-    report("precision", args, text, results)  # precision.json: what report.py renders
+    robot = "" if args.urdf == DEFAULT_URDF else f"-{Path(args.urdf).parent.name}"
+    report(f"precision{robot}", args, text, results)  # precision.json: what report.py renders
     return 0
 
 
