@@ -54,6 +54,7 @@ __all__ = [
     "cache_key",
     "fit_sphere_model",
     "load_or_fit",
+    "scene_fits",
     "urdf_content_hash",
     "write_fit",
 ]
@@ -195,6 +196,14 @@ def load_or_fit(
     if directory is not None:
         write_fit(model, directory)
     return model
+
+
+def scene_fits(
+    scene: Scene, directory: Path | None, options: FitOptions | None = None
+) -> dict[str, SphereModel]:
+    """Each distinct URDF of `scene` → its fit (`load_or_fit`), in name order."""
+    urdfs = sorted({robot.urdf for robot in scene.robots})
+    return {urdf: load_or_fit(urdf, directory, options) for urdf in urdfs}
 
 
 def write_fit(model: SphereModel, directory: Path) -> Path:
@@ -374,11 +383,8 @@ class SphereChecker(nn.Module):
     def for_scene(
         cls, scene: Scene, options: FitOptions | None = None, cache_dir: Path | None = None
     ) -> SphereChecker:
-        """Fit (or, with `cache_dir`, load or fit and store) a model per distinct URDF."""
-        urdfs = sorted({robot.urdf for robot in scene.robots})
-        if cache_dir is None:
-            return cls(scene, {u: fit_sphere_model(u, options) for u in urdfs})
-        return cls(scene, {u: load_or_fit(u, cache_dir, options) for u in urdfs})
+        """The checker of `scene` with the fit of each of its URDFs (`scene_fits`)."""
+        return cls(scene, scene_fits(scene, cache_dir, options))
 
     def _apply(self, fn: Any, recurse: bool = True) -> SphereChecker:
         """Move the pair index tensors with the buffers (their slack lists stay on the host)."""

@@ -44,7 +44,7 @@ from deepcollide_core.models.links import (
 )
 from deepcollide_core.scene import Scene
 from deepcollide_core.spec import LinksParams
-from deepcollide_core.spheres import FIT_PRESETS, SphereModel, load_or_fit
+from deepcollide_core.spheres import FIT_PRESETS, SphereModel, scene_fits
 from deepcollide_core.training.context import FitJob
 from deepcollide_core.training.loop import (
     BestState,
@@ -250,10 +250,7 @@ def _coverings(params: LinksParams, scene: Scene, cache: Path | None) -> dict[st
     """The mid-phase's sphere coverings of every URDF of the scene (none for "none")."""
     if params.spheres == "none":
         return {}
-    options = FIT_PRESETS[params.spheres]
-    return {
-        urdf: load_or_fit(urdf, cache, options) for urdf in sorted({r.urdf for r in scene.robots})
-    }
+    return scene_fits(scene, cache, FIT_PRESETS[params.spheres])
 
 
 def _fit_net(

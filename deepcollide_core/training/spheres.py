@@ -15,7 +15,7 @@ from deepcollide_core.models import CollisionModel, FitResult
 from deepcollide_core.models.features import FeatureMap
 from deepcollide_core.models.spheres import SpheresConfig, SpheresHead
 from deepcollide_core.spec import SpheresParams
-from deepcollide_core.spheres import FIT_PRESETS, load_or_fit
+from deepcollide_core.spheres import FIT_PRESETS, scene_fits
 from deepcollide_core.training.context import FitJob
 from deepcollide_core.training.prepare import check_splits
 
@@ -30,8 +30,7 @@ def fit_spheres(params: SpheresParams, job: FitJob) -> FitResult:
         raise InvalidInput("a spheres model needs the scene (its obstacles)")
     check_splits(job.kinematics, train, validation)
     options = dataclasses.replace(FIT_PRESETS[params.fit], spheres=params.spheres, seed=params.seed)
-    urdfs = sorted({robot.urdf for robot in job.context.scene.robots})
-    fits = {urdf: load_or_fit(urdf, job.context.cache_dir, options) for urdf in urdfs}
+    fits = scene_fits(job.context.scene, job.context.cache_dir, options)
     config = SpheresConfig(
         job.context.scene.model_dump(mode="json"),
         {urdf: fit.to_dict() for urdf, fit in fits.items()},

@@ -41,7 +41,7 @@ from deepcollide_core.scene import resolve_urdf
 from deepcollide_core.segments import SegmentAnswer, interpolate, summarise
 from deepcollide_core.simulation import CollisionWorld
 from deepcollide_core.spec import DatasetSpec, TrainingRequest
-from deepcollide_core.spheres import SphereChecker, load_or_fit
+from deepcollide_core.spheres import SphereChecker
 from deepcollide_core.termmargins import calibration_parts, proven_colliding_rows
 from deepcollide_core.training.links import focus
 from tests.helpers import two_arm_scene
@@ -460,8 +460,7 @@ def test_what_the_sphere_checker_calls_free_is_free_at_every_safety_level(
     registry, model_id = trained
     manifest = registry.get_manifest(model_id)
     scene = registry.get_scene(manifest.scene_id)
-    urdfs = {robot.urdf for robot in scene.robots}
-    checker = SphereChecker(scene, {u: load_or_fit(u, registry.geometry_dir) for u in urdfs})
+    checker = SphereChecker.for_scene(scene, cache_dir=registry.geometry_dir)
     _, _, q = _uniform_rows(registry, model_id, seed=5)
     with torch.inference_mode():
         sphere_free = ~checker(q.double()).collision.cpu().numpy()
