@@ -60,7 +60,8 @@ class ClearanceWorld(Closing):
         self.dof, self.lower, self.upper = self.world.dof, self.world.lower, self.world.upper
         self.term_names = self.world.term_names
         self._bodies = [self.layout.robot_link(g) for g in range(self.layout.num_links)]
-        self._sizes = np.array([o.size for o in scene.obstacles], dtype=np.float32)
+        obstacles = scene.primitive_obstacles("the pair labeler")
+        self._sizes = np.array([o.size for o in obstacles], dtype=np.float32)
 
     def close(self) -> None:
         self.world.close()

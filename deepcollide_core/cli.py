@@ -29,6 +29,7 @@ from typer.exceptions import TyperException
 from deepcollide_core.decision import collides
 from deepcollide_core.errors import DeepCollideError, InvalidInput
 from deepcollide_core.evaluation import confusion
+from deepcollide_core.geometry.obstacles import obstacle_size
 from deepcollide_core.labeling import Labeler, Rows, label_options
 from deepcollide_core.manifest import Evaluation, InferenceSeconds
 from deepcollide_core.pipeline import run_training
@@ -36,7 +37,7 @@ from deepcollide_core.predictor import Predictor
 from deepcollide_core.registry import Registry
 from deepcollide_core.render import render_scene_png
 from deepcollide_core.sampling import uniform
-from deepcollide_core.scene import Arrangement, GenerateSpec, Scene, generate_scene
+from deepcollide_core.scene import Arrangement, GenerateSpec, Scene
 from deepcollide_core.simulation import CollisionWorld, LabelOptions
 from deepcollide_core.spec import GeneratedScene, TrainingRequest, resolve_scene
 from deepcollide_core.spheres import (
@@ -171,7 +172,8 @@ def scene_table(scene: Scene) -> Table:
         table.add_row(str(i), "robot", robot.urdf, position, "")
     for i, obstacle in enumerate(scene.obstacles):
         position = ", ".join(f"{v:.3f}" for v in obstacle.position)
-        table.add_row(str(i), "obstacle", obstacle.shape, position, f"{obstacle.size:.3f}")
+        size = f"{obstacle_size(obstacle):.3f}"
+        table.add_row(str(i), "obstacle", obstacle.shape, position, size)
     return table
 
 
@@ -188,7 +190,7 @@ def scene_generate(
     spec = GenerateSpec(
         robots=robots, obstacles=obstacles, arrangement=arrangement, seed=seed, urdf=urdf
     )
-    scene = generate_scene(spec)
+    scene = resolve_scene(GeneratedScene(generate=spec))
     out.write_text(scene.model_dump_json(indent=2))
     console.print(scene_table(scene))
     console.print(f"wrote {out}")

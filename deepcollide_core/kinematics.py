@@ -8,7 +8,6 @@ from joint angles so that a stored model answers raw configurations.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -16,6 +15,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from deepcollide_core.rotations import rotation_from_quaternion, rotation_from_rpy
 from deepcollide_core.scene import Scene, resolve_urdf
 from deepcollide_core.urdf import JointSpec, parse_urdf
 
@@ -26,34 +26,10 @@ __all__ = [
     "SMALL_BATCH",
     "RobotChain",
     "SceneKinematics",
-    "rotation_from_quaternion",
-    "rotation_from_rpy",
 ]
 
 SMALL_BATCH = 256
 """Batches up to this many configurations take the homogeneous-transform walk."""
-
-
-def rotation_from_rpy(rpy: tuple[float, float, float]) -> np.ndarray:
-    """URDF fixed-axis roll/pitch/yaw: R = Rz(yaw)·Ry(pitch)·Rx(roll)."""
-    r, p, y = rpy
-    rx = np.array([[1, 0, 0], [0, math.cos(r), -math.sin(r)], [0, math.sin(r), math.cos(r)]])
-    ry = np.array([[math.cos(p), 0, math.sin(p)], [0, 1, 0], [-math.sin(p), 0, math.cos(p)]])
-    rz = np.array([[math.cos(y), -math.sin(y), 0], [math.sin(y), math.cos(y), 0], [0, 0, 1]])
-    return rz @ ry @ rx
-
-
-def rotation_from_quaternion(q: tuple[float, float, float, float]) -> np.ndarray:
-    """Rotation matrix of a quaternion [x, y, z, w] (normalised first)."""
-    array = np.asarray(q, dtype=np.float64)
-    x, y, z, w = array / float(np.linalg.norm(array))
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
 
 
 def _skew(axis: np.ndarray) -> np.ndarray:

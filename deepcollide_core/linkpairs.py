@@ -31,7 +31,8 @@ from torch import nn
 from deepcollide_core.errors import InvalidInput
 from deepcollide_core.geometry.links import link_geometries
 from deepcollide_core.geometry.reach import static_reach
-from deepcollide_core.kinematics import SceneKinematics, rotation_from_quaternion
+from deepcollide_core.kinematics import SceneKinematics
+from deepcollide_core.rotations import rotation_from_quaternion
 from deepcollide_core.scene import BoxObstacle, Scene, resolve_urdf
 
 __all__ = [
@@ -198,6 +199,7 @@ class PairLayout(nn.Module):
         """`shapes`: the link types to use (a stored model's), in type order; by default
         `link_shapes` of the scene's URDFs in order of first appearance."""
         super().__init__()
+        obstacles = scene.primitive_obstacles("the deepcollide-links kind")
         if shapes is None:
             found = {(s.urdf, s.link): s for r in scene.robots for s in link_shapes(r.urdf)}
             shapes = list(found.values())
@@ -215,7 +217,7 @@ class PairLayout(nn.Module):
                 link_robot.append(r)
         self.types = types
         self.num_links = len(link_type)
-        self.num_obstacles = len(scene.obstacles)
+        self.num_obstacles = len(obstacles)
         f32 = torch.float32
         self._constant("link_type", torch.tensor(link_type, dtype=torch.long))
         centres = [types[t].centre for t in link_type]
@@ -227,18 +229,18 @@ class PairLayout(nn.Module):
             "type_keypoints",
             torch.tensor([t.keypoints for t in types], dtype=f32),
         )
-        rotation = [rotation_from_quaternion(o.orientation) for o in scene.obstacles]
+        rotation = [rotation_from_quaternion(o.orientation) for o in obstacles]
         half = [
             list(o.half_extents) if isinstance(o, BoxObstacle) else [o.radius] * 3
-            for o in scene.obstacles
+            for o in obstacles
         ]
         bound = [
             math.hypot(*o.half_extents) if isinstance(o, BoxObstacle) else o.radius
-            for o in scene.obstacles
+            for o in obstacles
         ]
-        is_box = [isinstance(o, BoxObstacle) for o in scene.obstacles]
+        is_box = [isinstance(o, BoxObstacle) for o in obstacles]
         is_cube = [b and max(h) - min(h) <= 1e-9 for b, h in zip(is_box, half, strict=True)]
-        positions = [list(o.position) for o in scene.obstacles]
+        positions = [list(o.position) for o in obstacles]
         self._constant("obstacle_position", torch.tensor(positions, dtype=f32).reshape(-1, 3))
         self._constant(
             "obstacle_rotation", torch.tensor(np.array(rotation), dtype=f32).reshape(-1, 3, 3)

@@ -15,17 +15,21 @@ from typing import Annotated, Literal
 
 import numpy as np
 import pybullet_data
-from pydantic import Field, Strict, field_validator
+from pydantic import Field, Strict, field_validator, model_validator
 
 from deepcollide_core.errors import InvalidInput
 from deepcollide_core.types import FiniteFloat, StrictModel
 
 __all__ = [
     "BASE_XY_RANGE",
+    "CELL_ARRANGEMENTS",
     "DEFAULT_URDF",
     "IDENTITY",
+    "MAX_CELL_FURNITURE",
     "MAX_OBSTACLES",
     "MAX_PLACEMENT_DRAWS",
+    "MAX_POINTS",
+    "MESH_SUFFIXES",
     "MAX_ROBOTS",
     "OBSTACLE_BASE_DISTANCE",
     "OBSTACLE_SCALE",
@@ -37,14 +41,19 @@ __all__ = [
     "Arrangement",
     "BoxObstacle",
     "GenerateSpec",
+    "MeshObstacle",
+    "PointsObstacle",
+    "PrimitiveObstacle",
     "Obstacle",
     "Quaternion",
     "Robot",
     "Scene",
     "SphereObstacle",
     "Vec3",
+    "generate_robots",
     "generate_scene",
     "quaternion_from_euler",
+    "resolve_data_file",
     "resolve_urdf",
 ]
 
@@ -55,6 +64,10 @@ Quaternion = tuple[FiniteFloat, FiniteFloat, FiniteFloat, FiniteFloat]
 DEFAULT_URDF = "kuka_iiwa/model.urdf"
 MAX_ROBOTS = 6
 MAX_OBSTACLES = 200
+MAX_POINTS = 100_000
+"""Points in all of a scene's clouds together: 100 000 points are ~6 MB of JSON, within the
+service's 8 MiB body limit."""
+MESH_SUFFIXES = (".obj", ".stl")
 IDENTITY: Quaternion = (0.0, 0.0, 0.0, 1.0)
 
 
@@ -117,7 +130,73 @@ class SphereObstacle(StrictModel):
         return 2.0 * self.radius
 
 
-Obstacle = Annotated[BoxObstacle | SphereObstacle, Field(discriminator="shape")]
+class MeshObstacle(StrictModel):
+    """A rigid object of `pybullet_data`: a single-link URDF (`urdf`, e.g. a table) or a mesh
+    file (`mesh`, .obj or .stl), scaled by `scale` and placed at the pose. It collides as
+    PyBullet collides it: a URDF's collision elements, one convex hull per mesh (per OBJ
+    group), inflated by PyBullet's 1 mm collision margin (`geometry.obstacles`, which also
+    reads the file and refuses a URDF of several links)."""
+
+    shape: Literal["mesh"] = "mesh"
+    urdf: Annotated[str, Field(min_length=1, max_length=200)] | None = None
+    mesh: Annotated[str, Field(min_length=1, max_length=200)] | None = None
+    scale: Annotated[FiniteFloat, Field(gt=0, le=10)] = 1.0
+    position: Vec3
+    orientation: Quaternion = IDENTITY
+
+    _unit = field_validator("orientation")(_check_quaternion)
+
+    @field_validator("urdf")
+    @classmethod
+    def _safe_urdf(cls, value: str | None) -> str | None:
+        if value is not None:
+            resolve_urdf(value)
+        return value
+
+    @field_validator("mesh")
+    @classmethod
+    def _safe_mesh(cls, value: str | None) -> str | None:
+        if value is not None:
+            resolve_data_file(value, MESH_SUFFIXES)
+        return value
+
+    @model_validator(mode="after")
+    def _one_source(self) -> MeshObstacle:
+        if (self.urdf is None) == (self.mesh is None):
+            raise ValueError("a mesh obstacle names exactly one of `urdf` and `mesh`")
+        return self
+
+    @property
+    def source(self) -> str:
+        """The `pybullet_data` file it is loaded from."""
+        return self.urdf if self.urdf is not None else str(self.mesh)
+
+
+class PointsObstacle(StrictModel):
+    """A point cloud in world coordinates (metres), each point a sphere of `radius`, as
+    depth-camera pipelines inflate their points."""
+
+    shape: Literal["points"] = "points"
+    points: Annotated[list[Vec3], Field(min_length=1, max_length=MAX_POINTS)]
+    radius: Annotated[FiniteFloat, Field(gt=0, le=0.5)] = 0.01
+
+    @property
+    def position(self) -> Vec3:
+        """The cloud's centroid (where a view or a table row places it)."""
+        c = np.asarray(self.points, dtype=np.float64).mean(axis=0)
+        return (float(c[0]), float(c[1]), float(c[2]))
+
+    @property
+    def size(self) -> float:
+        """One point's diameter, metres."""
+        return 2.0 * self.radius
+
+
+Obstacle = Annotated[
+    BoxObstacle | SphereObstacle | MeshObstacle | PointsObstacle, Field(discriminator="shape")
+]
+PrimitiveObstacle = BoxObstacle | SphereObstacle
+"""What the geometric kinds (`deepcollide-links`, `spheres`) model."""
 
 
 class Scene(StrictModel):
@@ -126,6 +205,25 @@ class Scene(StrictModel):
     robots: Annotated[list[Robot], Field(min_length=1, max_length=MAX_ROBOTS)]
     obstacles: Annotated[list[Obstacle], Field(max_length=MAX_OBSTACLES)] = []
 
+    @model_validator(mode="after")
+    def _points_within_limit(self) -> Scene:
+        total = sum(len(o.points) for o in self.obstacles if isinstance(o, PointsObstacle))
+        if total > MAX_POINTS:
+            raise ValueError(f"the scene's point clouds hold {total} points; at most {MAX_POINTS}")
+        return self
+
+    def primitive_obstacles(self, what: str) -> list[PrimitiveObstacle]:
+        """The obstacles, all boxes and spheres; a mesh or a cloud is refused, since `what`
+        models boxes and spheres only (the configuration-space kinds learn any obstacle)."""
+        for index, obstacle in enumerate(self.obstacles):
+            if not isinstance(obstacle, PrimitiveObstacle):
+                raise InvalidInput(
+                    f"obstacle {index} is a {obstacle.shape!r} obstacle, and {what} models box "
+                    f"and sphere obstacles only: use model kind 'deepcollide' or 'fastron', "
+                    f"which learn any obstacle from its labels"
+                )
+        return [o for o in self.obstacles if isinstance(o, PrimitiveObstacle)]
+
     @property
     def scene_id(self) -> str:
         """Stable content hash: equal scenes (same numbers) get the same id."""
@@ -133,15 +231,20 @@ class Scene(StrictModel):
         return "s-" + hashlib.sha256(canonical.encode()).hexdigest()[:16]
 
 
-Arrangement = Literal["default", "close", "far"]
+Arrangement = Literal["default", "close", "far", "cell", "cell-points"]
+CELL_ARRANGEMENTS = ("cell", "cell-points")
+"""Arrangements whose obstacles are work-cell furniture (meshes) or a camera's point cloud."""
 
 ROBOT_DISTANCE_BOUNDS: dict[str, tuple[float, float]] = {
     "default": (0.5, 5.0),
     "close": (0.5, 2.0),
     "far": (2.0, 5.0),
+    "cell": (1.0, 2.0),
+    "cell-points": (1.0, 2.0),
 }
 """(min, max) distance between robot bases per arrangement (the authors'
-`generate_environment.py`)."""
+`generate_environment.py`; the cells' arms share their furniture, a metre or two apart)."""
+MAX_CELL_FURNITURE = 12
 
 BASE_XY_RANGE = 1.5
 OBSTACLE_XY_RANGE = 2.0
@@ -163,6 +266,8 @@ class GenerateSpec(StrictModel):
     arrangement: Arrangement = "default"
     seed: Annotated[int, Strict(), Field(ge=0, lt=2**32)] = 0
     urdf: Annotated[str, Field(min_length=1, max_length=200)] = DEFAULT_URDF
+    points: Annotated[int, Strict(), Field(ge=1, le=MAX_POINTS)] = 4096
+    """The camera's points in a `cell-points` arrangement."""
 
     @field_validator("urdf")
     @classmethod
@@ -170,16 +275,32 @@ class GenerateSpec(StrictModel):
         resolve_urdf(value)
         return value
 
+    @model_validator(mode="after")
+    def _cells_fit(self) -> GenerateSpec:
+        if self.arrangement in CELL_ARRANGEMENTS and self.obstacles > MAX_CELL_FURNITURE:
+            raise ValueError(
+                f"a {self.arrangement!r} arrangement places at most {MAX_CELL_FURNITURE} pieces "
+                f"of furniture; obstacles = {self.obstacles}"
+            )
+        return self
+
 
 def resolve_urdf(urdf: str) -> Path:
     """Path of a URDF inside `pybullet_data`; anything that escapes that root is refused."""
+    return resolve_data_file(urdf, (".urdf",))
+
+
+def resolve_data_file(name: str, suffixes: tuple[str, ...]) -> Path:
+    """Path of a file inside `pybullet_data` ending in one of `suffixes`; anything that
+    escapes that root is refused."""
     root = Path(pybullet_data.getDataPath()).resolve()
-    candidate = Path(urdf)
-    if candidate.is_absolute() or ".." in candidate.parts or not urdf.endswith(".urdf"):
-        raise InvalidInput(f"urdf {urdf!r} must be a relative .urdf path inside pybullet_data")
+    candidate = Path(name)
+    kind = " or ".join(suffixes)
+    if candidate.is_absolute() or ".." in candidate.parts or not name.lower().endswith(suffixes):
+        raise InvalidInput(f"{name!r} must be a relative {kind} path inside pybullet_data")
     path = (root / candidate).resolve()
     if root not in path.parents or not path.is_file():
-        raise InvalidInput(f"urdf {urdf!r} is not a file in pybullet_data ({root})")
+        raise InvalidInput(f"{name!r} is not a file in pybullet_data ({root})")
     return path
 
 
@@ -229,13 +350,32 @@ def _admissible(
     return bool(distances.min() >= bounds[0] and distances.min() <= bounds[1])
 
 
-def generate_scene(spec: GenerateSpec) -> Scene:
-    """The authors' environment for `spec` (bases, yaws, obstacle poses), fully expanded."""
-    rng = np.random.RandomState(spec.seed)
+def generate_robots(
+    rng: np.random.RandomState, spec: GenerateSpec
+) -> tuple[list[Robot], list[np.ndarray]]:
+    """The authors' first draws: the arms' bases (x, y, 0) and yaws, as `Robot`s and points."""
     bounds = ROBOT_DISTANCE_BOUNDS[spec.arrangement]
     xy = (-BASE_XY_RANGE, BASE_XY_RANGE)
     bases = _place(rng, spec.robots, [xy, xy], [], (0.0, math.inf), bounds, "robot bases")
     yaws = [float(rng.uniform(0, 2 * math.pi, size=3)[2]) for _ in bases]  # roll, pitch zeroed
+    robots = [
+        Robot(
+            urdf=spec.urdf,
+            base_position=(float(b[0]), float(b[1]), 0.0),
+            base_orientation=quaternion_from_euler(0.0, 0.0, yaw),
+        )
+        for b, yaw in zip(bases, yaws, strict=True)
+    ]
+    return robots, bases
+
+
+def generate_scene(spec: GenerateSpec) -> Scene:
+    """The authors' environment for `spec` (bases, yaws, obstacle poses), fully expanded. The
+    cell arrangements are furnished by `cells.generate_cell` (`spec.resolve_scene` picks)."""
+    if spec.arrangement in CELL_ARRANGEMENTS:
+        raise InvalidInput(f"arrangement {spec.arrangement!r} is cells.generate_cell's")
+    rng = np.random.RandomState(spec.seed)
+    robots, bases = generate_robots(rng, spec)
     oxy = (-OBSTACLE_XY_RANGE, OBSTACLE_XY_RANGE)
     centres = _place(
         rng,
@@ -246,7 +386,7 @@ def generate_scene(spec: GenerateSpec) -> Scene:
         OBSTACLE_SPACING,
         "obstacles",
     )
-    obstacles: list[BoxObstacle | SphereObstacle] = []
+    obstacles: list[Obstacle] = []
     for index, centre in enumerate(centres):
         roll, pitch, yaw = rng.uniform(0, 2 * math.pi, size=3)
         pose = {
@@ -257,12 +397,4 @@ def generate_scene(spec: GenerateSpec) -> Scene:
             obstacles.append(BoxObstacle(half_extents=(OBSTACLE_SCALE,) * 3, **pose))
         else:
             obstacles.append(SphereObstacle(radius=OBSTACLE_SCALE, **pose))
-    robots = [
-        Robot(
-            urdf=spec.urdf,
-            base_position=(float(b[0]), float(b[1]), 0.0),
-            base_orientation=quaternion_from_euler(0.0, 0.0, yaw),
-        )
-        for b, yaw in zip(bases, yaws, strict=True)
-    ]
     return Scene(robots=robots, obstacles=obstacles)

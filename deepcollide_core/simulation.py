@@ -20,14 +20,21 @@ import numpy as np
 import pybullet
 import pybullet_data
 
+from deepcollide_core.bodies import add_obstacle, show_points
+from deepcollide_core.clouds import CloudContacts
 from deepcollide_core.dataset import Clearances
 from deepcollide_core.errors import InvalidInput
-from deepcollide_core.scene import BoxObstacle, Scene, SphereObstacle, resolve_urdf
+from deepcollide_core.geometry.obstacles import obstacle_size
+from deepcollide_core.rotations import rotations_from_quaternions
+from deepcollide_core.scene import (
+    PointsObstacle,
+    Scene,
+    resolve_urdf,
+)
 from deepcollide_core.types import Closing
 from deepcollide_core.urdf import parse_urdf
 
 __all__ = [
-    "OBSTACLE_COLOUR",
     "ROBOT_COLOUR",
     "CollisionWorld",
     "LabelOptions",
@@ -36,7 +43,6 @@ __all__ = [
     "term_names",
 ]
 
-OBSTACLE_COLOUR = (0.85, 0.35, 0.25, 1.0)
 ROBOT_COLOUR = (0.9, 0.9, 0.92, 1.0)
 
 
@@ -138,34 +144,17 @@ class CollisionWorld(Closing):
         self.obstacles: list[int] = []
         self.obstacle_sizes: dict[int, float] = {}
         for obstacle in self.scene.obstacles:
-            body = self._add_obstacle(obstacle, visual)
+            if isinstance(obstacle, PointsObstacle):
+                if visual:
+                    show_points(c, obstacle)
+                continue
+            body = add_obstacle(c, obstacle, visual)
             self.obstacles.append(body)
-            self.obstacle_sizes[body] = obstacle.size
+            self.obstacle_sizes[body] = obstacle_size(obstacle)
         self._robot_index = {body: r for r, body in enumerate(self.robots)}
-
-    def _add_obstacle(self, obstacle: BoxObstacle | SphereObstacle, visual: bool) -> int:
-        c = self.client
-        if isinstance(obstacle, BoxObstacle):
-            shape = {"shapeType": pybullet.GEOM_BOX, "halfExtents": obstacle.half_extents}
-        else:
-            shape = {"shapeType": pybullet.GEOM_SPHERE, "radius": obstacle.radius}
-        collision = pybullet.createCollisionShape(physicsClientId=c, **shape)
-        visual_shape = -1
-        if visual:
-            visual_shape = pybullet.createVisualShape(
-                rgbaColor=OBSTACLE_COLOUR,
-                physicsClientId=c,
-                **shape,
-            )
-        return int(
-            pybullet.createMultiBody(
-                baseMass=0,
-                baseCollisionShapeIndex=collision,
-                baseVisualShapeIndex=visual_shape,
-                basePosition=obstacle.position,
-                baseOrientation=obstacle.orientation,
-                physicsClientId=c,
-            )
+        self.clouds = CloudContacts(self.scene)
+        self._cloud_size = min(
+            (o.size for o in self.scene.obstacles if isinstance(o, PointsObstacle)), default=1.0
         )
 
     def close(self) -> None:
@@ -199,9 +188,14 @@ class CollisionWorld(Closing):
         terms = np.zeros((n, len(self.term_names)), dtype=np.uint8)
         penetration = np.zeros(n, dtype=np.float32)
         ratio = np.zeros(n, dtype=np.float32)
+        frames = None if self.clouds.empty else np.zeros((n, self.clouds.num_links, 7))
         for i in range(n):
             self.set_configuration(q[i])
             penetration[i], ratio[i] = self._contacts(terms[i])
+            if frames is not None:
+                frames[i] = self._link_frames()
+        if frames is not None:
+            self._cloud_contacts(frames, terms, penetration, ratio)
         collision = terms.max(axis=1) if terms.shape[1] else np.zeros(n, dtype=np.uint8)
         return Labels(collision, terms, list(self.term_names), penetration, ratio)
 
@@ -223,6 +217,34 @@ class CollisionWorld(Closing):
                 if body in self.obstacle_sizes:
                     deepest_ratio = max(deepest_ratio, -distance / self.obstacle_sizes[body])
         return deepest, deepest_ratio
+
+    def _link_frames(self) -> np.ndarray:
+        """(L, 7) every arm's non-base link frame as PyBullet placed it: origin, quaternion."""
+        c = self.client
+        rows = []
+        for body in self.robots:
+            links = list(range(pybullet.getNumJoints(body, physicsClientId=c)))
+            states = pybullet.getLinkStates(
+                body, links, computeForwardKinematics=True, physicsClientId=c
+            )
+            rows += [[*state[4], *state[5]] for state in states]
+        return np.asarray(rows, dtype=np.float64).reshape(-1, 7)
+
+    def _cloud_contacts(
+        self, frames: np.ndarray, terms: np.ndarray, penetration: np.ndarray, ratio: np.ndarray
+    ) -> None:
+        """Add the point clouds' contacts (clouds.py: exact, without a PyBullet body each) for
+        the rows' link frames (n, L, 7)."""
+        n, links = frames.shape[:2]
+        rotation = rotations_from_quaternions(frames[..., 3:].reshape(-1, 4)).reshape(
+            n, links, 3, 3
+        )
+        depth = self.clouds.depths(rotation, frames[..., :3])
+        for r in range(len(self.robots)):
+            terms[depth[:, r] > 0, self._term_index[f"arm{r}-env"]] = 1
+        deepest = depth.max(axis=1).astype(np.float32)
+        np.maximum(penetration, deepest, out=penetration)
+        np.maximum(ratio, deepest / self._cloud_size, out=ratio)
 
     def _term_of(self, body_a: int, body_b: int) -> str | None:
         robot_a = self._robot_index.get(body_a)

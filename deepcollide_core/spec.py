@@ -14,7 +14,15 @@ from typing import Annotated, Any, Literal, NamedTuple
 from pydantic import ConfigDict, Field, Strict, model_validator
 from pydantic_core import to_json
 
-from deepcollide_core.scene import GenerateSpec, Scene, generate_scene
+from deepcollide_core.cells import generate_cell
+from deepcollide_core.geometry.obstacles import object_pieces
+from deepcollide_core.scene import (
+    CELL_ARRANGEMENTS,
+    GenerateSpec,
+    MeshObstacle,
+    Scene,
+    generate_scene,
+)
 from deepcollide_core.types import FiniteFloat, StrictModel
 
 __all__ = [
@@ -48,6 +56,7 @@ __all__ = [
     "SpheresSpec",
     "TERM_TOP_UP_FACTOR",
     "TrainingRequest",
+    "GEOMETRIC_KINDS",
     "UPLOAD_KINDS",
     "resolve_scene",
 ]
@@ -388,6 +397,9 @@ UPLOAD_KINDS: tuple[ModelKind, ...] = ("deepcollide", "fastron")
 first is the default there): the pair and sphere kinds place obstacles the upload does not
 have, and the composite kind needs per-term labels."""
 
+GEOMETRIC_KINDS: tuple[ModelKind, ...] = ("deepcollide-links", "spheres")
+"""Kinds built on the obstacles' shapes (boxes and spheres; `Scene.primitive_obstacles`)."""
+
 DEFAULT_MODEL_KIND: ModelKind = "deepcollide-links"
 """What a request without `model` trains: the most accurate kind (README, Results)."""
 DEFAULT_DATASETS: dict[ModelKind, DatasetSpec] = {
@@ -431,6 +443,33 @@ class TrainingRequest(StrictModel):
         return data
 
     @model_validator(mode="after")
+    def _meshes_are_readable(self) -> TrainingRequest:
+        """Read every mesh obstacle's file now: a URDF of several links, a mesh without faces
+        is a 422, not a failed job."""
+        if isinstance(self.scene, Scene):
+            for obstacle in self.scene.obstacles:
+                if isinstance(obstacle, MeshObstacle):
+                    object_pieces(obstacle)
+        return self
+
+    @model_validator(mode="after")
+    def _geometric_kinds_have_primitives(self) -> TrainingRequest:
+        """The pair and sphere kinds model boxes and spheres; meshes and clouds are learned by
+        the configuration-space kinds (checked without running the generator)."""
+        if self.model.kind not in GEOMETRIC_KINDS:
+            return self
+        what = f"model kind {self.model.kind!r}"
+        if isinstance(self.scene, Scene):
+            self.scene.primitive_obstacles(what)
+        elif self.scene.generate.arrangement in CELL_ARRANGEMENTS:
+            raise ValueError(
+                f"arrangement {self.scene.generate.arrangement!r} places mesh or point-cloud "
+                f"obstacles, and {what} models box and sphere obstacles only: use model kind "
+                f"'deepcollide' or 'fastron'"
+            )
+        return self
+
+    @model_validator(mode="after")
     def _uploads_have_robots_only(self) -> TrainingRequest:
         """A model of uploaded labels knows the robots, not the obstacles."""
         source = self.dataset.source
@@ -470,5 +509,9 @@ class TrainingRequest(StrictModel):
 
 
 def resolve_scene(source: SceneSource) -> Scene:
-    """The explicit scene of a request, running the generator when asked to."""
-    return generate_scene(source.generate) if isinstance(source, GeneratedScene) else source
+    """The explicit scene of a request, running the generator (or the cells') when asked to."""
+    if not isinstance(source, GeneratedScene):
+        return source
+    if source.generate.arrangement in CELL_ARRANGEMENTS:
+        return generate_cell(source.generate)
+    return generate_scene(source.generate)

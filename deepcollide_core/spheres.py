@@ -39,7 +39,8 @@ from deepcollide_core.geometry.distances import (
 from deepcollide_core.geometry.fitting import FitOptions, LinkSpheres, fit_link
 from deepcollide_core.geometry.links import link_geometries, mesh_paths
 from deepcollide_core.geometry.reach import static_reach
-from deepcollide_core.kinematics import SceneKinematics, rotation_from_quaternion
+from deepcollide_core.kinematics import SceneKinematics
+from deepcollide_core.rotations import rotation_from_quaternion
 from deepcollide_core.scene import BoxObstacle, Scene, SphereObstacle, resolve_urdf
 from deepcollide_core.urdf import JointSpec, parse_urdf
 
@@ -324,6 +325,7 @@ class SphereChecker(nn.Module):
 
     def __init__(self, scene: Scene, models: Mapping[str, SphereModel]) -> None:
         super().__init__()
+        obstacles = scene.primitive_obstacles("the sphere checker")
         self.scene = scene
         self.num_robots = len(scene.robots)
         self.term_names = [f"arm{r}-env" for r in range(self.num_robots)] + [
@@ -354,8 +356,8 @@ class SphereChecker(nn.Module):
             self.register_buffer(f"{kind}_radii", torch.as_tensor(radii, dtype=f32))
             self.register_buffer(f"{kind}_spread", torch.as_tensor(spread, dtype=f32))
             self._smallest[kind] = float(radii.min())
-        boxes = [o for o in scene.obstacles if isinstance(o, BoxObstacle)]
-        sphere_obstacles = [o for o in scene.obstacles if isinstance(o, SphereObstacle)]
+        boxes = [o for o in obstacles if isinstance(o, BoxObstacle)]
+        sphere_obstacles = [o for o in obstacles if isinstance(o, SphereObstacle)]
         box_rot = np.array([rotation_from_quaternion(b.orientation) for b in boxes]).reshape(
             -1, 3, 3
         )

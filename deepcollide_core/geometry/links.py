@@ -17,7 +17,7 @@ import numpy as np
 from deepcollide_core.errors import InvalidInput
 from deepcollide_core.geometry.hulls import Hull, circle, fibonacci_sphere
 from deepcollide_core.geometry.meshes import read_mesh
-from deepcollide_core.kinematics import rotation_from_rpy
+from deepcollide_core.rotations import rotation_from_rpy
 from deepcollide_core.urdf import parse_urdf
 
 __all__ = [

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from deepcollide_core.kinematics import rotation_from_rpy
+from deepcollide_core.rotations import rotation_from_rpy
 from deepcollide_core.urdf import JointSpec
 
 __all__ = [

@@ -2,10 +2,11 @@
 
 PyBullet collides one convex hull per link mesh, inflated by the URDF collision margin
 (`geometry.links`, checked there against PyBullet's closest points). Here each of those hulls
-is a Coal convex shape with that margin as its swept-sphere radius, the obstacles are Coal
-boxes and spheres, and the paper's label rule (an arm against the obstacles or another arm)
-becomes broadphase queries: one dynamic AABB tree per arm, one for the obstacles, each arm's
-tree against the obstacles' and against every other arm's, stopping at the first contact. Forward
+is a Coal convex shape with that margin as its swept-sphere radius; the obstacles are Coal
+boxes and spheres, a mesh's convex pieces (`geometry.obstacles`) and a sphere per point of a
+cloud; and the paper's label rule (an arm against the obstacles or another arm) becomes
+broadphase queries: one dynamic AABB tree per arm, one for the obstacles, each arm's tree
+against the obstacles' and against every other arm's, stopping at the first contact. Forward
 kinematics is the library's (`SceneKinematics.link_frames`), once per batch of configurations.
 """
 
@@ -16,10 +17,20 @@ import numpy as np
 import torch
 
 from deepcollide_core.errors import InvalidInput
-from deepcollide_core.geometry.links import link_geometries
-from deepcollide_core.kinematics import SceneKinematics, rotation_from_quaternion
+from deepcollide_core.geometry.links import ConvexPiece, link_geometries
+from deepcollide_core.geometry.obstacles import object_pieces
+from deepcollide_core.kinematics import SceneKinematics
 from deepcollide_core.planners.edges import DEFAULT_RESOLUTION, ExactEdges
-from deepcollide_core.scene import BoxObstacle, Robot, Scene, resolve_urdf
+from deepcollide_core.rotations import rotation_from_quaternion
+from deepcollide_core.scene import (
+    BoxObstacle,
+    MeshObstacle,
+    Obstacle,
+    PointsObstacle,
+    Robot,
+    Scene,
+    resolve_urdf,
+)
 from deepcollide_core.simulation import LabelOptions
 
 __all__ = ["CoalEdges", "CoalWorld"]
@@ -27,6 +38,31 @@ __all__ = ["CoalEdges", "CoalWorld"]
 
 def _transform(rotation: np.ndarray, position: tuple[float, float, float]) -> coal.Transform3s:
     return coal.Transform3s(rotation, np.asarray(position, dtype=np.float64))
+
+
+def _convex(piece: ConvexPiece) -> coal.Convex:
+    """A convex piece as Coal collides it: its hull, swept by PyBullet's collision margin."""
+    vertices = coal.StdVec_Vec3s()
+    vertices.extend(list(piece.outer.vertices))
+    shape = coal.Convex.convexHull(vertices, False, "Qt")
+    shape.setSweptSphereRadius(piece.margin)
+    return shape
+
+
+def _obstacle_objects(obstacle: Obstacle) -> list[coal.CollisionObject]:
+    """An obstacle as placed Coal objects: a box or sphere, a mesh's convex pieces, a cloud's
+    points (one sphere each, in the obstacles' AABB tree)."""
+    if isinstance(obstacle, PointsObstacle):
+        sphere = coal.Sphere(obstacle.radius)
+        return [
+            coal.CollisionObject(sphere, _transform(np.eye(3), point)) for point in obstacle.points
+        ]
+    pose = _transform(rotation_from_quaternion(obstacle.orientation), obstacle.position)
+    if isinstance(obstacle, MeshObstacle):
+        return [coal.CollisionObject(_convex(piece), pose) for piece in object_pieces(obstacle)]
+    if isinstance(obstacle, BoxObstacle):
+        return [coal.CollisionObject(coal.Box(*(2.0 * np.asarray(obstacle.half_extents))), pose)]
+    return [coal.CollisionObject(coal.Sphere(obstacle.radius), pose)]
 
 
 class CoalWorld:
@@ -47,14 +83,9 @@ class CoalWorld:
             offset = self._add_arm(robot, offset)
         self._obstacles = coal.DynamicAABBTreeCollisionManager()
         for obstacle in scene.obstacles:
-            if isinstance(obstacle, BoxObstacle):
-                shape = coal.Box(*(2.0 * np.asarray(obstacle.half_extents)))
-            else:
-                shape = coal.Sphere(obstacle.radius)
-            rotation = rotation_from_quaternion(obstacle.orientation)
-            placed = coal.CollisionObject(shape, _transform(rotation, obstacle.position))
-            self._static.append(placed)
-            self._obstacles.registerObject(placed)
+            for placed in _obstacle_objects(obstacle):
+                self._static.append(placed)
+                self._obstacles.registerObject(placed)
         self._obstacles.setup()
         arms = self._arms
         self._queries = [(arm, self._obstacles) for arm in arms]
@@ -68,10 +99,7 @@ class CoalWorld:
         geometries = link_geometries(resolve_urdf(robot.urdf))
         for geometry in geometries:
             for piece in geometry.pieces:
-                vertices = coal.StdVec_Vec3s()
-                vertices.extend(list(piece.outer.vertices))
-                shape = coal.Convex.convexHull(vertices, False, "Qt")
-                shape.setSweptSphereRadius(piece.margin)
+                shape = _convex(piece)
                 if geometry.link < 0:  # the base link never moves
                     placed = coal.CollisionObject(shape, base)
                     self._static.append(placed)

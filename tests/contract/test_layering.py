@@ -24,9 +24,12 @@ ROOT = Path(__file__).resolve().parents[2]
 CORE = ROOT / "deepcollide_core"
 CORE_LAYERS: list[set[str]] = [
     {"errors", "types", "segments"},
-    {"urdf", "scene", "spec", "kinematics", "manifest", "progress", "decision", "geometry"},
+    {"rotations"},
+    {"urdf", "scene", "kinematics", "progress", "geometry", "bodies"},
+    {"cells", "spec", "manifest", "decision"},
     {
         "simulation",
+        "clouds",
         "spheres",
         "dataset",
         "sampling",

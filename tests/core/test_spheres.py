@@ -26,10 +26,11 @@ from deepcollide_core.geometry.hulls import Hull, sample_inside
 from deepcollide_core.geometry.links import HULL_MARGIN, link_geometries
 from deepcollide_core.geometry.meshes import read_obj, read_stl
 from deepcollide_core.geometry.reach import static_reach
-from deepcollide_core.kinematics import SceneKinematics, rotation_from_quaternion
+from deepcollide_core.kinematics import SceneKinematics
 from deepcollide_core.models.base import CollisionModel, export_model, import_model
 from deepcollide_core.models.features import FeatureMap
 from deepcollide_core.models.spheres import SpheresConfig, SpheresHead
+from deepcollide_core.rotations import rotation_from_quaternion
 from deepcollide_core.scene import (
     BoxObstacle,
     GenerateSpec,

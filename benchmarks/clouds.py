@@ -1,0 +1,165 @@
+"""Point-cloud obstacles: a geometric checker's cost grows with the points, a learned one's not.
+
+Per cloud size (the `cell-points` arrangement of `--robots` iiwas and `--furniture` pieces,
+seed 0, the camera's points set to 1 000 … 100 000), on the same uniform configurations:
+
+- the labeler (`CollisionWorld.label`: PyBullet for the arms, clouds.py's exact k-d tree and
+  hull contacts for the points), batch `--rows`;
+- PyBullet with one sphere body per point (what a user of PyBullet alone would build), up to
+  `--bodies-max` points (its set-up alone takes ~28 s at 100 000);
+- Coal (a sphere per point in the obstacles' AABB tree, `planners.coalworld`);
+- the paper's network (`deepcollide` kind) trained through the pipeline on `--train` labelled
+  rows of that scene: its accuracy against the labeler on `--rows` fresh rows and its time at
+  batch 1 and batch 5 000 (`Predictor.predict_proba`, torch threads as set).
+
+Prints one table, writes benchmarks/out/clouds.json. Timings are single runs on a shared
+machine: run alone and quote ratios measured in the same run.
+
+    python benchmarks/clouds.py --points 1000 10000 100000     # ~10 min on 2 cores
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import pybullet
+
+from deepcollide_core.pipeline import run_training
+from deepcollide_core.planners.coalworld import CoalWorld
+from deepcollide_core.predictor import Predictor
+from deepcollide_core.registry import Registry
+from deepcollide_core.scene import (
+    GenerateSpec,
+    PointsObstacle,
+    Scene,
+    SphereObstacle,
+    generate_scene,
+)
+from deepcollide_core.simulation import CollisionWorld
+from deepcollide_core.spec import TrainingRequest
+
+OUT = Path(__file__).parent / "out" / "clouds.json"
+
+
+def _per_config_us(call: object, q: np.ndarray, repeats: int = 1) -> float:
+    """Median µs per configuration of `call(q)` over `repeats` calls."""
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        call(q)  # type: ignore[operator]
+        times.append(time.perf_counter() - start)
+    return float(np.median(times)) / len(q) * 1e6
+
+
+def _pybullet_bodies_us(scene: Scene, cloud: PointsObstacle, q: np.ndarray) -> float:
+    """µs per configuration with a PyBullet sphere body per point (bodies added in batches)."""
+    bodies = Scene(
+        robots=scene.robots, obstacles=[SphereObstacle(radius=cloud.radius, position=(9, 9, 9))]
+    )
+    with CollisionWorld(bodies) as world:
+        shape = pybullet.createCollisionShape(
+            pybullet.GEOM_SPHERE, radius=cloud.radius, physicsClientId=world.client
+        )
+        points = [list(p) for p in cloud.points]
+        for start in range(0, len(points), 4096):
+            pybullet.createMultiBody(
+                0, shape, batchPositions=points[start : start + 4096], physicsClientId=world.client
+            )
+        return _per_config_us(world.label, q)
+
+
+def _train(scene_spec: GenerateSpec, train: int, epochs: int, registry: Registry) -> Predictor:
+    request = TrainingRequest.model_validate(
+        {
+            "scene": {"generate": scene_spec.model_dump()},
+            "dataset": {"train": train, "test": 1000},
+            "model": {"kind": "deepcollide", "params": {"epochs": epochs}},
+        }
+    )
+    return Predictor.load(registry, run_training(request, registry))
+
+
+def measure(size: int, args: argparse.Namespace, registry: Registry) -> dict[str, float]:
+    spec = GenerateSpec(
+        robots=args.robots, obstacles=args.furniture, arrangement="cell-points", seed=0, points=size
+    )
+    scene = generate_scene(spec)
+    (cloud,) = scene.obstacles
+    assert isinstance(cloud, PointsObstacle)
+    with CollisionWorld(scene) as world:
+        q = np.random.default_rng(7).uniform(world.lower, world.upper, (args.rows, world.dof))
+        labeler_us = _per_config_us(world.label, q)
+        truth = world.label(q).collision.astype(bool)
+    row: dict[str, float] = {"points": size, "collision_rate": float(truth.mean())}
+    row["labeler_us"] = labeler_us
+    if size <= args.bodies_max:
+        row["pybullet_bodies_us"] = _pybullet_bodies_us(scene, cloud, q[: args.bodies_rows])
+    start = time.perf_counter()
+    coal = CoalWorld(scene)
+    row["coal_setup_s"] = time.perf_counter() - start
+    coal_rows = q[: args.coal_rows]
+    row["coal_us"] = _per_config_us(coal.label, coal_rows)
+    coal_agrees = float((coal.label(coal_rows) == truth[: args.coal_rows]).mean())
+    row["coal_agreement"] = coal_agrees
+    predictor = _train(spec, args.train, args.epochs, registry)
+    answered = predictor.predict_proba(q) >= 0.5
+    row["model_accuracy"] = float((answered == truth).mean())
+    row["model_batch1_us"] = _per_config_us(predictor.predict_proba, q[:1], repeats=300)
+    big = np.resize(q, (5000, q.shape[1]))
+    predictor.predict_proba(big)
+    row["model_batch5000_us"] = _per_config_us(predictor.predict_proba, big, repeats=5)
+    return row
+
+
+COLUMNS = [
+    ("points", "points", "{:.0f}"),
+    ("collision_rate", "collides", "{:.1%}"),
+    ("labeler_us", "labeler µs", "{:.0f}"),
+    ("pybullet_bodies_us", "PyBullet bodies µs", "{:.0f}"),
+    ("coal_us", "Coal µs", "{:.0f}"),
+    ("coal_agreement", "Coal = labels", "{:.2%}"),
+    ("model_accuracy", "model acc.", "{:.2%}"),
+    ("model_batch1_us", "model b1 µs", "{:.0f}"),
+    ("model_batch5000_us", "model b5000 µs", "{:.1f}"),
+]
+
+
+def table(rows: list[dict[str, float]]) -> str:
+    lines = ["| " + " | ".join(title for _, title, _ in COLUMNS) + " |"]
+    lines.append("|" + "---|" * len(COLUMNS))
+    for row in rows:
+        cells = [fmt.format(row[key]) if key in row else "–" for key, _, fmt in COLUMNS]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--points", type=int, nargs="+", default=[1000, 10_000, 100_000])
+    parser.add_argument("--robots", type=int, default=2)
+    parser.add_argument("--furniture", type=int, default=4)
+    parser.add_argument("--rows", type=int, default=2000)
+    parser.add_argument("--coal-rows", type=int, default=300)
+    parser.add_argument("--bodies-rows", type=int, default=100)
+    parser.add_argument("--bodies-max", type=int, default=100_000)
+    parser.add_argument("--train", type=int, default=20_000)
+    parser.add_argument("--epochs", type=int, default=30)
+    args = parser.parse_args()
+    rows = []
+    with tempfile.TemporaryDirectory() as directory:
+        registry = Registry(Path(directory))
+        for size in args.points:
+            rows.append(measure(size, args, registry))
+            print(table(rows[-1:]), flush=True)
+    print(table(rows))
+    OUT.parent.mkdir(parents=True, exist_ok=True)
+    OUT.write_text(json.dumps({"args": vars(args), "rows": rows}, indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,80 @@
+"""Static PyBullet bodies for a scene's obstacles (the labeler's world and the cells' cameras)."""
+
+from __future__ import annotations
+
+import pybullet
+
+from deepcollide_core.scene import (
+    MESH_SUFFIXES,
+    BoxObstacle,
+    MeshObstacle,
+    PointsObstacle,
+    SphereObstacle,
+    resolve_data_file,
+    resolve_urdf,
+)
+
+__all__ = ["OBSTACLE_COLOUR", "add_obstacle", "show_points"]
+
+OBSTACLE_COLOUR = (0.85, 0.35, 0.25, 1.0)
+
+
+def add_obstacle(
+    client: int, obstacle: BoxObstacle | SphereObstacle | MeshObstacle, visual: bool
+) -> int:
+    """A static PyBullet body for one obstacle (not a point cloud: `clouds.py` answers those)."""
+    if isinstance(obstacle, MeshObstacle) and obstacle.urdf is not None:
+        return int(
+            pybullet.loadURDF(
+                str(resolve_urdf(obstacle.urdf)),
+                obstacle.position,
+                obstacle.orientation,
+                useFixedBase=True,
+                globalScaling=obstacle.scale,
+                physicsClientId=client,
+            )
+        )
+    shape: dict[str, object]
+    if isinstance(obstacle, BoxObstacle):
+        shape = {"shapeType": pybullet.GEOM_BOX, "halfExtents": obstacle.half_extents}
+    elif isinstance(obstacle, SphereObstacle):
+        shape = {"shapeType": pybullet.GEOM_SPHERE, "radius": obstacle.radius}
+    else:
+        path = resolve_data_file(obstacle.source, MESH_SUFFIXES)
+        shape = {"shapeType": pybullet.GEOM_MESH, "fileName": str(path)}
+        shape["meshScale"] = [obstacle.scale] * 3
+    collision = pybullet.createCollisionShape(physicsClientId=client, **shape)
+    visual_shape = -1
+    if visual:
+        visual_shape = pybullet.createVisualShape(
+            rgbaColor=OBSTACLE_COLOUR, physicsClientId=client, **shape
+        )
+    return int(
+        pybullet.createMultiBody(
+            baseMass=0,
+            baseCollisionShapeIndex=collision,
+            baseVisualShapeIndex=visual_shape,
+            basePosition=obstacle.position,
+            baseOrientation=obstacle.orientation,
+            physicsClientId=client,
+        )
+    )
+
+
+def show_points(client: int, cloud: PointsObstacle) -> None:
+    """Visual-only spheres for a cloud (a rendered scene shows it; nothing collides with them)."""
+    shape = pybullet.createVisualShape(
+        pybullet.GEOM_SPHERE, radius=cloud.radius, rgbaColor=OBSTACLE_COLOUR, physicsClientId=client
+    )
+    points = [list(p) for p in cloud.points]
+    for start in range(0, len(points), _BATCH_BODIES):
+        pybullet.createMultiBody(
+            baseMass=0,
+            baseVisualShapeIndex=shape,
+            batchPositions=points[start : start + _BATCH_BODIES],
+            physicsClientId=client,
+        )
+
+
+_BATCH_BODIES = 4096
+"""Bodies per `createMultiBody(batchPositions=...)` call."""

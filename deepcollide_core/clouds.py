@@ -1,0 +1,136 @@
+"""Exact contacts between the arms and point-cloud obstacles, answered without PyBullet.
+
+Each point of a `PointsObstacle` is a sphere of the cloud's radius. PyBullet can hold one body
+per point, but it pays per body on every query (`benchmarks/clouds.py` measures how much), so
+the labeler answers clouds itself, with the same geometry PyBullet collides: each link's
+convex pieces (`geometry.links`) inflated by the 1 mm collision margin.
+
+Per batch of link frames (PyBullet's, read by the labeler): a k-d tree query per convex
+piece for the points within its bounding sphere plus radius and margin, then per candidate
+point the piece's plane test (a point inside is at the negative distance of its largest
+plane value; one whose largest plane value exceeds radius + margin is free) and an exact
+point-to-triangle distance only for the thin band between the two.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from deepcollide_core.geometry.links import ConvexPiece, link_geometries
+from deepcollide_core.rotations import rotation_from_quaternion
+from deepcollide_core.scene import PointsObstacle, Scene, resolve_urdf
+
+__all__ = ["CloudContacts", "point_triangle_distance"]
+
+
+@dataclass(frozen=True, eq=False)
+class _Piece:
+    """One convex piece of one arm, in its link frame; `link` is the flat index of its link
+    among all arms' non-base links, robot-major in PyBullet's order (−1: the base link, fixed
+    at `base`)."""
+
+    robot: int
+    link: int
+    piece: ConvexPiece
+    centre: np.ndarray
+    bound: float
+    base: tuple[np.ndarray, np.ndarray]
+
+
+class CloudContacts:
+    """Which arm touches a scene's point clouds, and how deep, for batches of configurations."""
+
+    def __init__(self, scene: Scene) -> None:
+        clouds = [o for o in scene.obstacles if isinstance(o, PointsObstacle)]
+        self.num_robots = len(scene.robots)
+        if clouds:
+            self.points = np.concatenate([np.asarray(c.points, dtype=np.float64) for c in clouds])
+            self.radii = np.concatenate([np.full(len(c.points), c.radius) for c in clouds])
+        else:
+            self.points, self.radii = np.zeros((0, 3)), np.zeros(0)
+        self.tree = cKDTree(self.points) if clouds else None
+        self.max_radius = float(self.radii.max(initial=0.0))
+        self.pieces: list[_Piece] = []
+        offset = 0
+        for r, robot in enumerate(scene.robots):
+            base = (rotation_from_quaternion(robot.base_orientation), np.array(robot.base_position))
+            geometries = link_geometries(resolve_urdf(robot.urdf))
+            for geometry in geometries:
+                link = -1 if geometry.link < 0 else offset + geometry.link
+                for piece in geometry.pieces:
+                    vertices = piece.outer.vertices
+                    centre = 0.5 * (vertices.min(axis=0) + vertices.max(axis=0))
+                    bound = float(np.linalg.norm(vertices - centre, axis=1).max())
+                    self.pieces.append(_Piece(r, link, piece, centre, bound, base))
+            offset += len(geometries) - 1
+        self.num_links = offset
+
+    @property
+    def empty(self) -> bool:
+        return self.tree is None
+
+    def depths(self, rotation: np.ndarray, position: np.ndarray) -> np.ndarray:
+        """(n, robots) deepest penetration of each arm into any cloud point, metres (0: free),
+        for n configurations' link frames: rotation (n, L, 3, 3), origin (n, L, 3)."""
+        n = len(position)
+        depth = np.zeros((n, self.num_robots))
+        if self.tree is None or n == 0:
+            return depth
+        for item in self.pieces:
+            if item.link < 0:
+                rot = np.broadcast_to(item.base[0], (n, 3, 3))
+                pos = np.broadcast_to(item.base[1], (n, 3))
+            else:
+                rot, pos = rotation[:, item.link], position[:, item.link]
+            centres = np.einsum("nij,j->ni", rot, item.centre) + pos
+            reach = item.bound + self.max_radius + item.piece.margin
+            found = self.tree.query_ball_point(centres, reach)
+            counts = np.fromiter((len(f) for f in found), dtype=np.int64, count=n)
+            if not counts.any():
+                continue
+            rows = np.repeat(np.arange(n), counts)
+            points = np.fromiter((j for f in found for j in f), dtype=np.int64, count=counts.sum())
+            local = np.einsum("mji,mj->mi", rot[rows], self.points[points] - pos[rows])
+            gap = self._signed_distance(item.piece, local, self.radii[points])
+            piece_depth = self.radii[points] + item.piece.margin - gap
+            hit = piece_depth > 0
+            np.maximum.at(depth[:, item.robot], rows[hit], piece_depth[hit])
+        return depth
+
+    @staticmethod
+    def _signed_distance(piece: ConvexPiece, local: np.ndarray, radii: np.ndarray) -> np.ndarray:
+        """Distance from each point (m, 3, link frame) to the piece's hull, negative inside;
+        exact wherever it decides a contact (beyond radius + margin only a lower bound)."""
+        hull = piece.outer
+        value = hull.plane_value(local)
+        band = np.flatnonzero((value > 0) & (value < radii + piece.margin))
+        if len(band):
+            value[band] = point_triangle_distance(local[band], hull.triangles).min(axis=1)
+        return value
+
+
+def point_triangle_distance(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """Euclidean distance from each point (m, 3) to each triangle (T, 3, 3) → (m, T): the
+    projection onto the triangle's plane where it falls inside, else the nearest edge."""
+    a, b, c = (triangles[:, i] for i in range(3))  # (T, 3)
+    normal = np.cross(b - a, c - a)
+    twice_area = np.linalg.norm(normal, axis=1)
+    unit = normal / np.where(twice_area > 0, twice_area, 1.0)[:, None]
+    offset = points[:, None, :] - a[None]  # (m, T, 3)
+    height = np.einsum("mtk,tk->mt", offset, unit)
+    foot = points[:, None, :] - height[..., None] * unit[None]
+    inside = np.ones(height.shape, dtype=bool)
+    for start, end in ((a, b), (b, c), (c, a)):
+        side = np.einsum("mtk,tk->mt", np.cross(end - start, foot - start[None]), unit)
+        inside &= side >= 0
+    best = np.where(inside & (twice_area > 0), np.abs(height), np.inf)
+    for start, end in ((a, b), (b, c), (c, a)):
+        edge = end - start
+        length = np.maximum(np.einsum("tk,tk->t", edge, edge), 1e-300)
+        along = np.clip(np.einsum("mtk,tk->mt", points[:, None] - start[None], edge) / length, 0, 1)
+        nearest = start[None] + along[..., None] * edge[None]
+        best = np.minimum(best, np.linalg.norm(points[:, None] - nearest, axis=2))
+    return best

@@ -1,0 +1,68 @@
+"""What PyBullet collides for a mesh obstacle, as convex pieces: in its own frame and placed.
+
+A `MeshObstacle` is a single-link URDF of `pybullet_data` (its collision elements, as
+`geometry.links` reads a robot's base link) or a mesh file (one convex hull per file, per
+`o`/`g` group for OBJ: what `createCollisionShape(GEOM_MESH)` builds), scaled uniformly.
+PyBullet inflates each piece by its 1 mm collision margin (`HULL_MARGIN`); the tests check
+the pieces against PyBullet's closest points.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+
+from deepcollide_core.errors import InvalidInput
+from deepcollide_core.geometry.hulls import Hull
+from deepcollide_core.geometry.links import HULL_MARGIN, ConvexPiece, link_geometries
+from deepcollide_core.geometry.meshes import read_mesh
+from deepcollide_core.rotations import rotation_from_quaternion
+from deepcollide_core.scene import (
+    MESH_SUFFIXES,
+    MeshObstacle,
+    Obstacle,
+    resolve_data_file,
+    resolve_urdf,
+)
+
+__all__ = ["object_pieces", "obstacle_size", "placed_vertices"]
+
+
+def object_pieces(obstacle: MeshObstacle) -> tuple[ConvexPiece, ...]:
+    """The obstacle's convex pieces in its own frame (scaled, not yet placed)."""
+    return _pieces(obstacle.urdf, obstacle.mesh, obstacle.scale)
+
+
+@functools.lru_cache(maxsize=64)
+def _pieces(urdf: str | None, mesh: str | None, scale: float) -> tuple[ConvexPiece, ...]:
+    if urdf is not None:
+        links = link_geometries(resolve_urdf(urdf))
+        if len(links) != 1:
+            raise InvalidInput(f"urdf obstacle {urdf!r} has {len(links)} links; it must have one")
+        pieces = [(p.outer.vertices, p.inner.vertices) for p in links[0].pieces]
+    else:
+        vertices = read_mesh(resolve_data_file(str(mesh), MESH_SUFFIXES))
+        pieces = [(v, v) for v in vertices]
+    if not pieces:
+        raise InvalidInput(f"obstacle {urdf or mesh!r} has no collision geometry")
+    return tuple(
+        ConvexPiece(Hull.of_points(outer * scale), Hull.of_points(inner * scale), HULL_MARGIN)
+        for outer, inner in pieces
+    )
+
+
+def placed_vertices(obstacle: MeshObstacle) -> list[np.ndarray]:
+    """Each piece's outer vertices in world coordinates (k, 3), metres."""
+    rotation = rotation_from_quaternion(obstacle.orientation)
+    position = np.asarray(obstacle.position, dtype=np.float64)
+    return [piece.outer.vertices @ rotation.T + position for piece in object_pieces(obstacle)]
+
+
+def obstacle_size(obstacle: Obstacle) -> float:
+    """An obstacle's size for depth ratios (metres): a box's smallest edge, a sphere's or a
+    cloud point's diameter, the smallest edge of a mesh's bounding box."""
+    if not isinstance(obstacle, MeshObstacle):
+        return obstacle.size
+    points = np.concatenate([piece.outer.vertices for piece in object_pieces(obstacle)])
+    return float((points.max(axis=0) - points.min(axis=0)).min())

@@ -1,0 +1,145 @@
+"""Mesh and point-cloud obstacles: their schema, PyBullet's and Coal's labels of them, the
+exact cloud contacts, the work-cell generator, and which kinds accept them."""
+
+import numpy as np
+import pytest
+from pydantic import ValidationError
+
+from deepcollide_core.cells import generate_cell
+from deepcollide_core.clouds import point_triangle_distance
+from deepcollide_core.geometry.obstacles import placed_vertices
+from deepcollide_core.pipeline import run_training
+from deepcollide_core.planners.coalworld import CoalWorld
+from deepcollide_core.predictor import Predictor
+from deepcollide_core.registry import Registry
+from deepcollide_core.scene import (
+    MAX_CELL_FURNITURE,
+    MAX_POINTS,
+    GenerateSpec,
+    MeshObstacle,
+    PointsObstacle,
+    Robot,
+    Scene,
+    SphereObstacle,
+)
+from deepcollide_core.simulation import CollisionWorld
+from deepcollide_core.spec import TrainingRequest
+
+CELL = GenerateSpec(robots=2, obstacles=4, arrangement="cell", seed=3)
+
+
+def _configurations(world: CollisionWorld, n: int, seed: int = 0) -> np.ndarray:
+    return np.random.default_rng(seed).uniform(world.lower, world.upper, (n, world.dof))
+
+
+def test_point_triangle_distance_is_the_nearest_point_of_the_triangle() -> None:
+    rng = np.random.default_rng(0)
+    triangles = rng.normal(size=(5, 3, 3))
+    points = rng.normal(size=(40, 3)) * 2
+    u, v = np.meshgrid(np.linspace(0, 1, 301), np.linspace(0, 1, 301))
+    keep = (u + v) <= 1
+    u, v = u[keep], v[keep]
+    found = point_triangle_distance(points, triangles)
+    for t, (a, b, c) in enumerate(triangles):
+        dense = a + u[:, None] * (b - a) + v[:, None] * (c - a)
+        brute = np.linalg.norm(points[:, None] - dense[None], axis=2).min(axis=1)
+        assert np.all(found[:, t] <= brute + 1e-9)  # never farther than a point of it
+        assert np.all(brute - found[:, t] < 0.02)  # the grid's own spacing
+
+
+def test_cloud_labels_equal_pybullet_with_a_body_per_point() -> None:
+    rng = np.random.default_rng(1)
+    points = rng.uniform([0.3, -0.5, 0.3], [0.8, 0.5, 0.5], (150, 3))
+    cloud = Scene(robots=[Robot()], obstacles=[PointsObstacle(points=points.tolist(), radius=0.02)])
+    bodies = Scene(
+        robots=[Robot()],
+        obstacles=[SphereObstacle(radius=0.02, position=tuple(p)) for p in points],
+    )
+    with CollisionWorld(cloud) as ours, CollisionWorld(bodies) as pybullet_bodies:
+        q = _configurations(ours, 600)
+        mine, theirs = ours.label(q), pybullet_bodies.label(q)
+    assert 0.05 < theirs.collision.mean() < 0.95
+    np.testing.assert_array_equal(mine.collision, theirs.collision)
+    np.testing.assert_allclose(mine.penetration, theirs.penetration, atol=1e-4)
+
+
+@pytest.mark.parametrize("arrangement", ["cell", "cell-points"])
+def test_coal_agrees_with_the_labeler_on_a_cell(arrangement: str) -> None:
+    scene = generate_cell(CELL.model_copy(update={"arrangement": arrangement, "points": 1500}))
+    with CollisionWorld(scene) as world:
+        q = _configurations(world, 400, seed=2)
+        labels = world.label(q)
+    coal = CoalWorld(scene).label(q)
+    assert 0.05 < labels.collision.mean() < 0.95
+    disagree = np.flatnonzero(coal != labels.collision.astype(bool))
+    assert len(disagree) <= 2  # contacts within float round-off of touching
+
+
+def test_cell_generator_is_seeded_and_places_furniture_on_the_floor_clear_of_the_arms() -> None:
+    scene = generate_cell(CELL)
+    assert scene.scene_id == generate_cell(CELL).scene_id
+    assert scene.scene_id != generate_cell(CELL.model_copy(update={"seed": 4})).scene_id
+    assert all(isinstance(o, MeshObstacle) for o in scene.obstacles)
+    assert len(scene.obstacles) == 4
+    bases = np.array([r.base_position for r in scene.robots])
+    for obstacle in scene.obstacles:
+        assert isinstance(obstacle, MeshObstacle)
+        vertices = np.concatenate(placed_vertices(obstacle))
+        assert vertices[:, 2].min() > -1e-6  # nothing below the floor
+        horizontal = np.linalg.norm(vertices[:, None, :2] - bases[None, :, :2], axis=2)
+        assert horizontal.min() > 0.2  # no piece over an arm's base
+    cloud = generate_cell(CELL.model_copy(update={"arrangement": "cell-points", "points": 900}))
+    (points,) = cloud.obstacles
+    assert isinstance(points, PointsObstacle) and len(points.points) == 900
+
+
+def test_mesh_and_points_obstacles_are_checked_on_input() -> None:
+    with pytest.raises(ValidationError, match="exactly one of"):
+        MeshObstacle(urdf="table/table.urdf", mesh="tray/tray_textured4.obj", position=(0, 0, 0))
+    with pytest.raises(ValidationError, match="inside pybullet_data"):
+        MeshObstacle(mesh="../../etc/passwd.obj", position=(0, 0, 0))
+    arm_as_obstacle = MeshObstacle(urdf="kuka_iiwa/model.urdf", position=(1, 0, 0))
+    scene = Scene(robots=[Robot()], obstacles=[arm_as_obstacle])
+    with pytest.raises(ValidationError, match="has 8 links"):
+        TrainingRequest.model_validate({"scene": scene.model_dump(), "model": {"kind": "fastron"}})
+    with pytest.raises(ValidationError, match=f"at most {MAX_POINTS}"):
+        half = [(0.0, 0.0, float(i)) for i in range(MAX_POINTS // 2 + 1)]
+        Scene(
+            robots=[Robot()],
+            obstacles=[PointsObstacle(points=half), PointsObstacle(points=half)],
+        )
+    with pytest.raises(ValidationError, match=f"at most {MAX_CELL_FURNITURE}"):
+        GenerateSpec(arrangement="cell", obstacles=MAX_CELL_FURNITURE + 1)
+
+
+@pytest.mark.parametrize("kind", ["deepcollide-links", "spheres"])
+def test_geometric_kinds_refuse_meshes_and_clouds_with_the_kinds_that_learn_them(
+    kind: str,
+) -> None:
+    for scene in ({"generate": CELL.model_dump()}, generate_cell(CELL).model_dump()):
+        with pytest.raises(ValidationError, match="use model kind 'deepcollide'"):
+            TrainingRequest.model_validate({"scene": scene, "model": {"kind": kind}})
+
+
+def test_the_paper_network_learns_a_point_cloud_cell(tmp_path: object) -> None:
+    spec = CELL.model_copy(update={"arrangement": "cell-points", "points": 1000, "robots": 1})
+    request = TrainingRequest.model_validate(
+        {
+            "scene": {"generate": spec.model_dump()},
+            "dataset": {"train": 3000, "test": 300, "calibration": 1000},
+            "model": {"kind": "deepcollide", "params": {"epochs": 15, "hidden": 64}},
+        }
+    )
+    registry = Registry(tmp_path)  # type: ignore[arg-type]
+    model_id = run_training(request, registry)
+    manifest = registry.get_manifest(model_id)
+    accuracy = manifest.evaluation.accuracy
+    assert accuracy is not None and accuracy > 0.85
+    predictor = Predictor.load(registry, model_id)
+    assert predictor.scene is not None
+    with CollisionWorld(predictor.scene) as world:
+        q = _configurations(world, 300, seed=5)
+        truth = world.label(q).collision
+    answered = predictor.predict_proba(q) >= 0.5
+    majority = max(truth.mean(), 1 - truth.mean())
+    assert (answered == truth.astype(bool)).mean() > majority + 0.1  # learned, not guessed
