@@ -76,9 +76,11 @@ bench: ## Precision, speed and planning of the default model, then the paper set
 	$(PYTHON) benchmarks/edges.py  # a planner's edges and small batches, beside PyBullet
 	$(PYTHON) benchmarks/report.py  # docs/PERFORMANCE.md's tables from benchmarks/out/*.json
 
-figures: ## Regenerate docs/figures/scene.png (the paper's seed-0 21-DoF scene, TinyRenderer)
+figures: ## Regenerate docs/figures/scene.png (the paper's seed-0 21-DoF scene) and cell.png (TinyRenderer)
 	$(BIN)/deepcollide scene generate --robots 3 --obstacles 25 --seed 0 --out docs/figures/scene-seed0.json
 	$(BIN)/deepcollide render docs/figures/scene-seed0.json --out docs/figures/scene.png --width 800 --height 500
+	$(BIN)/deepcollide scene generate --robots 2 --obstacles 4 --arrangement cell-points --points 20000 --out /tmp/deepcollide-cell.json
+	$(BIN)/deepcollide render /tmp/deepcollide-cell.json --out docs/figures/cell-points.png --width 800 --height 500
 
 serve: ## Start the API (DEEPCOLLIDE_HOST/DEEPCOLLIDE_PORT, default 127.0.0.1:8000)
 	$(PYTHON) -m service

@@ -5,9 +5,9 @@
 0.55–0.95 m from a random arm's base, at a random yaw and scale, clear of every base and of
 the other pieces. `"cell-points"` furnishes the same cell, then replaces the furniture by what
 two depth cameras above opposite sides of the cell see of it: rays from each camera towards
-points spread over the furniture's surfaces stop at the first surface they meet
-(`rayTestBatch`, so hidden faces are not seen), with 2 mm of depth noise, each point a 1 cm
-sphere.
+points spread over the furniture's surfaces stop where they first enter a convex piece (each
+ray clipped against the pieces' face planes, so hidden faces are not seen), with 2 mm of
+depth noise, each point a 1 cm sphere.
 """
 
 from __future__ import annotations
@@ -16,9 +16,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-import pybullet
 
-from deepcollide_core.bodies import add_obstacle
 from deepcollide_core.errors import InvalidInput
 from deepcollide_core.geometry.hulls import Hull
 from deepcollide_core.geometry.obstacles import placed_vertices
@@ -57,8 +55,6 @@ CAMERA_DISTANCE = 2.5
 """Each camera looks at the cell from this far out (horizontally) and this high, metres."""
 DEPTH_NOISE = 0.002
 CLOUD_RADIUS = 0.01
-_RAY_BATCH = 8192
-"""Rays per `rayTestBatch` call (PyBullet caps a batch at 16 384)."""
 
 
 @dataclass(frozen=True)
@@ -159,27 +155,21 @@ def camera_cloud(
     pieces: list[MeshObstacle], centre: np.ndarray, count: int, rng: np.random.Generator
 ) -> np.ndarray:
     """(count, 3) points two cameras on opposite sides of `centre` see of the pieces."""
-    client = pybullet.connect(pybullet.DIRECT)
-    try:
-        for piece in pieces:
-            add_obstacle(client, piece, visual=False)
-        hulls = [Hull.of_points(v) for piece in pieces for v in placed_vertices(piece)]
-        areas = np.array([_area(h) for h in hulls])
-        heading = rng.uniform(0, 2 * math.pi)
-        seen = []
-        for camera, share in enumerate((count // 2, count - count // 2)):
-            side = heading + math.pi * camera
-            eye = np.array(
-                [
-                    centre[0] + CAMERA_DISTANCE * math.cos(side),
-                    centre[1] + CAMERA_DISTANCE * math.sin(side),
-                    CAMERA_HEIGHT,
-                ]
-            )
-            seen.append(_visible(client, eye, _surface_targets(hulls, areas, share, rng), rng))
-        return np.concatenate(seen)
-    finally:
-        pybullet.disconnect(client)
+    hulls = [Hull.of_points(v) for piece in pieces for v in placed_vertices(piece)]
+    areas = np.array([_area(h) for h in hulls])
+    heading = rng.uniform(0, 2 * math.pi)
+    seen = []
+    for camera, share in enumerate((count // 2, count - count // 2)):
+        side = heading + math.pi * camera
+        eye = np.array(
+            [
+                centre[0] + CAMERA_DISTANCE * math.cos(side),
+                centre[1] + CAMERA_DISTANCE * math.sin(side),
+                CAMERA_HEIGHT,
+            ]
+        )
+        seen.append(_visible(hulls, eye, _surface_targets(hulls, areas, share, rng), rng))
+    return np.concatenate(seen)
 
 
 def _surface_targets(
@@ -187,27 +177,37 @@ def _surface_targets(
 ) -> np.ndarray:
     """`count` points spread over the hulls' surfaces by area."""
     per_hull = rng.multinomial(count, areas / areas.sum())
-    return np.concatenate(
-        [h.sample_surface(rng, k) for h, k in zip(hulls, per_hull, strict=True) if k]
-    )
+    chosen = [h.sample_surface(rng, k) for h, k in zip(hulls, per_hull, strict=True) if k]
+    return np.concatenate(chosen)
 
 
 def _visible(
-    client: int, eye: np.ndarray, targets: np.ndarray, rng: np.random.Generator
+    hulls: list[Hull], eye: np.ndarray, targets: np.ndarray, rng: np.random.Generator
 ) -> np.ndarray:
-    """Where each ray from `eye` through a target first meets a surface, with depth noise."""
-    direction = targets - eye
-    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
-    ends = targets + 0.05 * direction
-    hits = []
-    for start in range(0, len(targets), _RAY_BATCH):
-        chunk = ends[start : start + _RAY_BATCH]
-        froms = np.broadcast_to(eye, chunk.shape).tolist()
-        hits += pybullet.rayTestBatch(froms, chunk.tolist(), physicsClientId=client)
-    points = np.array([hit[3] for hit in hits], dtype=np.float64)
-    found = np.array([hit[0] >= 0 for hit in hits])
-    points[~found] = targets[~found]  # grazing rays that slip past an edge: the target itself
+    """Where each ray from `eye` towards a target first enters a hull, with depth noise."""
+    offset = targets - eye
+    reach = np.linalg.norm(offset, axis=1)
+    direction = offset / reach[:, None]
+    first = reach.copy()  # the target lies on a surface: the ray meets it there at the latest
+    for hull in hulls:
+        first = np.minimum(first, _entry(hull, eye, direction))
+    points = eye + first[:, None] * direction
     return points + rng.normal(0.0, DEPTH_NOISE, size=(len(points), 1)) * direction
+
+
+def _entry(hull: Hull, eye: np.ndarray, direction: np.ndarray) -> np.ndarray:
+    """Distance along each ray (m, 3) from `eye` at which it enters the hull (inf: misses),
+    by clipping the ray against every face plane."""
+    normals, offsets = hull.planes[:, :3], hull.planes[:, 3]
+    height = normals @ eye + offsets  # (F,) > 0: the eye is outside that face
+    speed = direction @ normals.T  # (m, F)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        crossing = -height[None] / speed
+    entering = np.where(speed < 0, crossing, -np.inf).max(axis=1)
+    leaving = np.where(speed > 0, crossing, np.inf).min(axis=1)
+    parallel_outside = ((speed == 0) & (height[None] > 0)).any(axis=1)
+    hit = (entering <= leaving) & (leaving > 0) & ~parallel_outside
+    return np.where(hit, np.maximum(entering, 0.0), np.inf)
 
 
 def _area(hull: Hull) -> float:

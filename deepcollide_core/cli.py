@@ -185,10 +185,16 @@ def scene_generate(
     arrangement: Arrangement = "default",
     seed: int = 0,
     urdf: str = "kuka_iiwa/model.urdf",
+    points: Annotated[int, typer.Option(help="The cameras' points (cell-points).")] = 4096,
 ) -> None:
-    """Run the paper's generator and write the expanded scene."""
+    """Run the paper's generator (or a cell's) and write the expanded scene."""
     spec = GenerateSpec(
-        robots=robots, obstacles=obstacles, arrangement=arrangement, seed=seed, urdf=urdf
+        robots=robots,
+        obstacles=obstacles,
+        arrangement=arrangement,
+        seed=seed,
+        urdf=urdf,
+        points=points,
     )
     scene = resolve_scene(GeneratedScene(generate=spec))
     out.write_text(scene.model_dump_json(indent=2))

@@ -25,10 +25,11 @@ CORE = ROOT / "deepcollide_core"
 CORE_LAYERS: list[set[str]] = [
     {"errors", "types", "segments"},
     {"rotations"},
-    {"urdf", "scene", "kinematics", "progress", "geometry", "bodies"},
+    {"urdf", "scene", "kinematics", "progress", "geometry"},
     {"cells", "spec", "manifest", "decision"},
     {
         "simulation",
+        "bodies",
         "clouds",
         "spheres",
         "dataset",

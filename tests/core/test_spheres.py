@@ -565,7 +565,7 @@ def _brute_force_terms(
         arms.append((centres, radii))
     terms = np.full((len(q), 3), np.inf)
     for r, (centres, radii) in enumerate(arms):
-        for obstacle in scene.obstacles:
+        for obstacle in scene.primitive_obstacles("this reference"):
             if isinstance(obstacle, BoxObstacle):
                 turn = rotation_from_quaternion(obstacle.orientation)
                 local = (centres - np.array(obstacle.position)) @ turn
