@@ -6,16 +6,19 @@ seed 0, the camera's points set to 1 000 … 100 000), on the same uniform confi
 - the labeler (`CollisionWorld.label`: PyBullet for the arms, clouds.py's exact k-d tree and
   hull contacts for the points), batch `--rows`;
 - PyBullet with one sphere body per point (what a user of PyBullet alone would build), up to
-  `--bodies-max` points (its set-up alone takes ~28 s at 100 000);
+  `--bodies-max` points, on the first `--bodies-rows` rows;
 - Coal (a sphere per point in the obstacles' AABB tree, `planners.coalworld`);
+- the sphere checker (`spheres` kind: each point a sphere obstacle), up to `--spheres-max`
+  points: µs per configuration and the collisions it misses (none: it is conservative);
 - the paper's network (`deepcollide` kind) trained through the pipeline on `--train` labelled
-  rows of that scene: its accuracy against the labeler on `--rows` fresh rows and its time at
-  batch 1 and batch 5 000 (`Predictor.predict_proba`, torch threads as set).
+  rows of that scene (a small calibration split and no term top-up: no safety level is
+  used): its accuracy against the labeler on `--rows` fresh rows and its time at batch 1 and
+  batch 5 000 (`Predictor.predict_proba`, torch threads as set).
 
 Prints one table, writes benchmarks/out/clouds.json. Timings are single runs on a shared
 machine: run alone and quote ratios measured in the same run.
 
-    python benchmarks/clouds.py --points 1000 10000 100000     # ~10 min on 2 cores
+    python benchmarks/clouds.py --points 1000 10000 100000 --train 5000 --epochs 20 --rows 1000
 """
 
 from __future__ import annotations
@@ -28,7 +31,9 @@ from pathlib import Path
 
 import numpy as np
 import pybullet
+import torch
 
+from deepcollide_core.cells import generate_cell
 from deepcollide_core.pipeline import run_training
 from deepcollide_core.planners.coalworld import CoalWorld
 from deepcollide_core.predictor import Predictor
@@ -38,10 +43,10 @@ from deepcollide_core.scene import (
     PointsObstacle,
     Scene,
     SphereObstacle,
-    generate_scene,
 )
 from deepcollide_core.simulation import CollisionWorld
 from deepcollide_core.spec import TrainingRequest
+from deepcollide_core.spheres import SphereChecker
 
 OUT = Path(__file__).parent / "out" / "clouds.json"
 
@@ -77,7 +82,7 @@ def _train(scene_spec: GenerateSpec, train: int, epochs: int, registry: Registry
     request = TrainingRequest.model_validate(
         {
             "scene": {"generate": scene_spec.model_dump()},
-            "dataset": {"train": train, "test": 1000},
+            "dataset": {"train": train, "test": 1000, "calibration": 2000, "term_positives": 0},
             "model": {"kind": "deepcollide", "params": {"epochs": epochs}},
         }
     )
@@ -88,7 +93,7 @@ def measure(size: int, args: argparse.Namespace, registry: Registry) -> dict[str
     spec = GenerateSpec(
         robots=args.robots, obstacles=args.furniture, arrangement="cell-points", seed=0, points=size
     )
-    scene = generate_scene(spec)
+    scene = generate_cell(spec)
     (cloud,) = scene.obstacles
     assert isinstance(cloud, PointsObstacle)
     with CollisionWorld(scene) as world:
@@ -106,6 +111,14 @@ def measure(size: int, args: argparse.Namespace, registry: Registry) -> dict[str
     row["coal_us"] = _per_config_us(coal.label, coal_rows)
     coal_agrees = float((coal.label(coal_rows) == truth[: args.coal_rows]).mean())
     row["coal_agreement"] = coal_agrees
+    if size <= args.spheres_max:
+        checker = SphereChecker.for_scene(scene)
+        with torch.inference_mode():
+            tensor = torch.as_tensor(q)
+            called = checker(tensor).collision.numpy()
+            row["spheres_us"] = _per_config_us(checker, tensor)
+        row["spheres_missed"] = float((truth & ~called).sum())
+        row["spheres_tnr"] = float((~called & ~truth).sum() / max((~truth).sum(), 1))
     predictor = _train(spec, args.train, args.epochs, registry)
     answered = predictor.predict_proba(q) >= 0.5
     row["model_accuracy"] = float((answered == truth).mean())
@@ -123,6 +136,9 @@ COLUMNS = [
     ("pybullet_bodies_us", "PyBullet bodies µs", "{:.0f}"),
     ("coal_us", "Coal µs", "{:.0f}"),
     ("coal_agreement", "Coal = labels", "{:.2%}"),
+    ("spheres_us", "spheres µs", "{:.0f}"),
+    ("spheres_missed", "spheres missed", "{:.0f}"),
+    ("spheres_tnr", "spheres TNR", "{:.1%}"),
     ("model_accuracy", "model acc.", "{:.2%}"),
     ("model_batch1_us", "model b1 µs", "{:.0f}"),
     ("model_batch5000_us", "model b5000 µs", "{:.1f}"),
@@ -146,7 +162,8 @@ def main() -> None:
     parser.add_argument("--rows", type=int, default=2000)
     parser.add_argument("--coal-rows", type=int, default=300)
     parser.add_argument("--bodies-rows", type=int, default=100)
-    parser.add_argument("--bodies-max", type=int, default=100_000)
+    parser.add_argument("--bodies-max", type=int, default=10_000)
+    parser.add_argument("--spheres-max", type=int, default=10_000)
     parser.add_argument("--train", type=int, default=20_000)
     parser.add_argument("--epochs", type=int, default=30)
     args = parser.parse_args()

@@ -214,13 +214,14 @@ class Scene(StrictModel):
 
     def primitive_obstacles(self, what: str) -> list[PrimitiveObstacle]:
         """The obstacles, all boxes and spheres; a mesh or a cloud is refused, since `what`
-        models boxes and spheres only (the configuration-space kinds learn any obstacle)."""
+        models boxes and spheres only (the configuration-space kinds learn any obstacle, the
+        sphere checker covers them conservatively)."""
         for index, obstacle in enumerate(self.obstacles):
             if not isinstance(obstacle, PrimitiveObstacle):
                 raise InvalidInput(
                     f"obstacle {index} is a {obstacle.shape!r} obstacle, and {what} models box "
-                    f"and sphere obstacles only: use model kind 'deepcollide' or 'fastron', "
-                    f"which learn any obstacle from its labels"
+                    f"and sphere obstacles only: use model kind 'deepcollide' or 'fastron' "
+                    f"(they learn any obstacle from its labels) or 'spheres'"
                 )
         return [o for o in self.obstacles if isinstance(o, PrimitiveObstacle)]
 

@@ -397,8 +397,9 @@ UPLOAD_KINDS: tuple[ModelKind, ...] = ("deepcollide", "fastron")
 first is the default there): the pair and sphere kinds place obstacles the upload does not
 have, and the composite kind needs per-term labels."""
 
-GEOMETRIC_KINDS: tuple[ModelKind, ...] = ("deepcollide-links", "spheres")
-"""Kinds built on the obstacles' shapes (boxes and spheres; `Scene.primitive_obstacles`)."""
+GEOMETRIC_KINDS: tuple[ModelKind, ...] = ("deepcollide-links",)
+"""Kinds built on box and sphere obstacles only (`Scene.primitive_obstacles`); the sphere
+checker covers meshes by boxes and clouds by spheres."""
 
 DEFAULT_MODEL_KIND: ModelKind = "deepcollide-links"
 """What a request without `model` trains: the most accurate kind (README, Results)."""
@@ -454,8 +455,9 @@ class TrainingRequest(StrictModel):
 
     @model_validator(mode="after")
     def _geometric_kinds_have_primitives(self) -> TrainingRequest:
-        """The pair and sphere kinds model boxes and spheres; meshes and clouds are learned by
-        the configuration-space kinds (checked without running the generator)."""
+        """The pair kind models boxes and spheres; meshes and clouds are learned by the
+        configuration-space kinds and covered by the sphere checker (checked without running
+        the generator)."""
         if self.model.kind not in GEOMETRIC_KINDS:
             return self
         what = f"model kind {self.model.kind!r}"
@@ -465,7 +467,7 @@ class TrainingRequest(StrictModel):
             raise ValueError(
                 f"arrangement {self.scene.generate.arrangement!r} places mesh or point-cloud "
                 f"obstacles, and {what} models box and sphere obstacles only: use model kind "
-                f"'deepcollide' or 'fastron'"
+                f"'deepcollide' or 'fastron' (they learn any obstacle from its labels) or 'spheres'"
             )
         return self
 

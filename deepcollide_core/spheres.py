@@ -38,10 +38,11 @@ from deepcollide_core.geometry.distances import (
 )
 from deepcollide_core.geometry.fitting import FitOptions, LinkSpheres, fit_link
 from deepcollide_core.geometry.links import link_geometries, mesh_paths
+from deepcollide_core.geometry.obstacles import BoundingBox, bounding_boxes
 from deepcollide_core.geometry.reach import static_reach
 from deepcollide_core.kinematics import SceneKinematics
 from deepcollide_core.rotations import rotation_from_quaternion
-from deepcollide_core.scene import BoxObstacle, Scene, SphereObstacle, resolve_urdf
+from deepcollide_core.scene import BoxObstacle, MeshObstacle, Scene, SphereObstacle, resolve_urdf
 from deepcollide_core.urdf import JointSpec, parse_urdf
 
 __all__ = [
@@ -296,6 +297,30 @@ class _Link:
     reach: float
 
 
+def _boxes_and_spheres(scene: Scene) -> tuple[list[BoundingBox], np.ndarray, np.ndarray]:
+    """The scene's obstacles as boxes and spheres (centres (S, 3), radii (S,)): boxes and
+    spheres as they are, each point of a cloud a sphere, each convex piece of a mesh its
+    bounding box (`geometry.obstacles.bounding_boxes`: conservative)."""
+    boxes: list[BoundingBox] = []
+    centres: list[np.ndarray] = []
+    radii: list[np.ndarray] = []
+    for obstacle in scene.obstacles:
+        if isinstance(obstacle, BoxObstacle):
+            rotation = rotation_from_quaternion(obstacle.orientation)
+            half = np.asarray(obstacle.half_extents, dtype=np.float64)
+            boxes.append(BoundingBox(rotation, np.asarray(obstacle.position), half))
+        elif isinstance(obstacle, MeshObstacle):
+            boxes += bounding_boxes(obstacle)
+        elif isinstance(obstacle, SphereObstacle):
+            centres.append(np.asarray([obstacle.position], dtype=np.float64))
+            radii.append(np.array([obstacle.radius]))
+        else:
+            centres.append(np.asarray(obstacle.points, dtype=np.float64))
+            radii.append(np.full(len(obstacle.points), obstacle.radius))
+    sphere_centres = np.concatenate(centres) if centres else np.zeros((0, 3))
+    return boxes, sphere_centres, np.concatenate(radii) if radii else np.zeros(0)
+
+
 class SphereChecker(nn.Module):
     """Batched conservative checker of one scene: q (n, dof) radians, robot-major → SphereResult.
 
@@ -325,7 +350,6 @@ class SphereChecker(nn.Module):
 
     def __init__(self, scene: Scene, models: Mapping[str, SphereModel]) -> None:
         super().__init__()
-        obstacles = scene.primitive_obstacles("the sphere checker")
         self.scene = scene
         self.num_robots = len(scene.robots)
         self.term_names = [f"arm{r}-env" for r in range(self.num_robots)] + [
@@ -356,16 +380,10 @@ class SphereChecker(nn.Module):
             self.register_buffer(f"{kind}_radii", torch.as_tensor(radii, dtype=f32))
             self.register_buffer(f"{kind}_spread", torch.as_tensor(spread, dtype=f32))
             self._smallest[kind] = float(radii.min())
-        boxes = [o for o in obstacles if isinstance(o, BoxObstacle)]
-        sphere_obstacles = [o for o in obstacles if isinstance(o, SphereObstacle)]
-        box_rot = np.array([rotation_from_quaternion(b.orientation) for b in boxes]).reshape(
-            -1, 3, 3
-        )
-        box_pos = np.array([b.position for b in boxes], dtype=np.float64).reshape(-1, 3)
+        boxes, sphere_pos, sphere_radii = _boxes_and_spheres(scene)
+        box_rot = np.array([b.rotation for b in boxes]).reshape(-1, 3, 3)
+        box_pos = np.array([b.centre for b in boxes], dtype=np.float64).reshape(-1, 3)
         box_half = np.array([b.half_extents for b in boxes], dtype=np.float64).reshape(-1, 3)
-        sphere_pos = np.array([s.position for s in sphere_obstacles], dtype=np.float64)
-        sphere_pos = sphere_pos.reshape(-1, 3)
-        sphere_radii = np.array([s.radius for s in sphere_obstacles], dtype=np.float64)
         axes = np.transpose(box_rot, (1, 0, 2)).reshape(3, -1)
         self.register_buffer("box_axes", torch.as_tensor(axes, dtype=f32))
         offsets = np.einsum("bj,bji->bi", box_pos, box_rot)

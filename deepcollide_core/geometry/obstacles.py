@@ -10,6 +10,7 @@ the pieces against PyBullet's closest points.
 from __future__ import annotations
 
 import functools
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -26,7 +27,7 @@ from deepcollide_core.scene import (
     resolve_urdf,
 )
 
-__all__ = ["object_pieces", "obstacle_size", "placed_vertices"]
+__all__ = ["BoundingBox", "bounding_boxes", "object_pieces", "obstacle_size", "placed_vertices"]
 
 
 def object_pieces(obstacle: MeshObstacle) -> tuple[ConvexPiece, ...]:
@@ -66,3 +67,27 @@ def obstacle_size(obstacle: Obstacle) -> float:
         return obstacle.size
     points = np.concatenate([piece.outer.vertices for piece in object_pieces(obstacle)])
     return float((points.max(axis=0) - points.min(axis=0)).min())
+
+
+@dataclass(frozen=True)
+class BoundingBox:
+    """An oriented box in world coordinates: `rotation` (box → world), `centre`, `half_extents`."""
+
+    rotation: np.ndarray
+    centre: np.ndarray
+    half_extents: np.ndarray
+
+
+def bounding_boxes(obstacle: MeshObstacle) -> list[BoundingBox]:
+    """One box per convex piece that contains it inflated by its margin, along the piece's
+    principal axes: what a box-and-sphere checker may collide instead, never missing a contact."""
+    boxes = []
+    for piece, vertices in zip(object_pieces(obstacle), placed_vertices(obstacle), strict=True):
+        mean = vertices.mean(axis=0)
+        _, _, axes = np.linalg.svd(vertices - mean, full_matrices=False)
+        rotation = axes.T if np.linalg.det(axes) > 0 else axes.T * np.array([1.0, 1.0, -1.0])
+        local = vertices @ rotation
+        low, high = local.min(axis=0), local.max(axis=0)
+        centre = rotation @ (0.5 * (low + high))
+        boxes.append(BoundingBox(rotation, centre, 0.5 * (high - low) + piece.margin))
+    return boxes

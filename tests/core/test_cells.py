@@ -3,6 +3,7 @@ exact cloud contacts, the work-cell generator, and which kinds accept them."""
 
 import numpy as np
 import pytest
+import torch
 from pydantic import ValidationError
 
 from deepcollide_core.cells import generate_cell
@@ -24,6 +25,7 @@ from deepcollide_core.scene import (
 )
 from deepcollide_core.simulation import CollisionWorld
 from deepcollide_core.spec import TrainingRequest
+from deepcollide_core.spheres import SphereChecker
 
 CELL = GenerateSpec(robots=2, obstacles=4, arrangement="cell", seed=3)
 
@@ -112,13 +114,26 @@ def test_mesh_and_points_obstacles_are_checked_on_input() -> None:
         GenerateSpec(arrangement="cell", obstacles=MAX_CELL_FURNITURE + 1)
 
 
-@pytest.mark.parametrize("kind", ["deepcollide-links", "spheres"])
-def test_geometric_kinds_refuse_meshes_and_clouds_with_the_kinds_that_learn_them(
-    kind: str,
-) -> None:
+def test_the_pair_kind_refuses_meshes_and_clouds_naming_the_kinds_that_take_them() -> None:
     for scene in ({"generate": CELL.model_dump()}, generate_cell(CELL).model_dump()):
         with pytest.raises(ValidationError, match="use model kind 'deepcollide'"):
-            TrainingRequest.model_validate({"scene": scene, "model": {"kind": kind}})
+            TrainingRequest.model_validate({"scene": scene, "model": {"kind": "deepcollide-links"}})
+        TrainingRequest.model_validate({"scene": scene, "model": {"kind": "spheres"}})
+
+
+@pytest.mark.parametrize("arrangement", ["cell", "cell-points"])
+def test_the_sphere_checker_covers_meshes_and_clouds_without_missing_a_contact(
+    arrangement: str,
+) -> None:
+    scene = generate_cell(CELL.model_copy(update={"arrangement": arrangement, "points": 1500}))
+    checker = SphereChecker.for_scene(scene)
+    with CollisionWorld(scene) as world:
+        q = _configurations(world, 400, seed=3)
+        truth = world.label(q).collision.astype(bool)
+    with torch.inference_mode():
+        called = checker(torch.as_tensor(q)).collision.numpy()
+    assert truth.any() and not (truth & ~called).any()  # conservative: every contact seen
+    assert (called & ~truth).mean() < 0.3  # and not everything called colliding
 
 
 def test_the_paper_network_learns_a_point_cloud_cell(tmp_path: object) -> None:
