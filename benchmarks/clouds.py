@@ -27,7 +27,9 @@ import argparse
 import json
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pybullet
@@ -51,12 +53,14 @@ from deepcollide_core.spheres import SphereChecker
 OUT = Path(__file__).parent / "out" / "clouds.json"
 
 
-def _per_config_us(call: object, q: np.ndarray, repeats: int = 1) -> float:
-    """Median µs per configuration of `call(q)` over `repeats` calls."""
+def _per_config_us(call: Callable[[Any], object], q: Any, repeats: int = 1) -> float:
+    """Median µs per configuration of `call(q)` over `repeats` calls, after one warm-up call
+    (first calls pay one-off costs: torch's kernels, Coal's trees)."""
+    call(q[:2])
     times = []
     for _ in range(repeats):
         start = time.perf_counter()
-        call(q)  # type: ignore[operator]
+        call(q)
         times.append(time.perf_counter() - start)
     return float(np.median(times)) / len(q) * 1e6
 

@@ -103,10 +103,14 @@ class CloudContacts:
     @staticmethod
     def _signed_distance(piece: ConvexPiece, local: np.ndarray, radii: np.ndarray) -> np.ndarray:
         """Distance from each point (m, 3, link frame) to the piece's hull, negative inside;
-        exact wherever it decides a contact (beyond radius + margin only a lower bound)."""
+        exact wherever it decides a contact (+inf or a lower bound beyond radius + margin).
+        A screen of a few faces (`Hull.within`) drops most candidates before the full test."""
         hull = piece.outer
-        value = hull.plane_value(local)
-        band = np.flatnonzero((value > 0) & (value < radii + piece.margin))
+        reach = radii + piece.margin
+        value = np.full(len(local), np.inf)
+        near = np.flatnonzero(hull.within(local, slack=float(reach.max())))
+        value[near] = hull.plane_value(local[near])
+        band = near[(value[near] > 0) & (value[near] < reach[near])]
         if len(band):
             value[band] = point_triangle_distance(local[band], hull.triangles).min(axis=1)
         return value
