@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from deepcollide_core.geometry.hulls import Hull
 from deepcollide_core.geometry.links import ConvexPiece, link_geometries
 from deepcollide_core.rotations import rotation_from_quaternion
 from deepcollide_core.scene import PointsObstacle, Scene, resolve_urdf
@@ -112,29 +113,37 @@ class CloudContacts:
         value[near] = hull.plane_value(local[near])
         band = near[(value[near] > 0) & (value[near] < reach[near])]
         if len(band):
-            value[band] = point_triangle_distance(local[band], hull.triangles).min(axis=1)
+            value[band] = _hull_distance(hull, local[band])
         return value
 
 
+def _hull_distance(hull: Hull, points: np.ndarray) -> np.ndarray:
+    """Exact distance (m,) from points outside the hull to it. The nearest point lies on a
+    face whose plane the point is outside of (some normal of its normal cone points at the
+    point), so only those (point, face) pairs are measured: one to three per point."""
+    row, face = np.nonzero(points @ hull.planes[:, :3].T + hull.planes[:, 3] > 0)
+    distance = point_triangle_distance(points[row], hull.triangles[face])
+    nearest = np.full(len(points), np.inf)
+    np.minimum.at(nearest, row, distance)
+    return nearest
+
+
 def point_triangle_distance(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
-    """Euclidean distance from each point (m, 3) to each triangle (T, 3, 3) → (m, T): the
+    """Euclidean distance from each point (m, 3) to its triangle (m, 3, 3) → (m,): the
     projection onto the triangle's plane where it falls inside, else the nearest edge."""
-    a, b, c = (triangles[:, i] for i in range(3))  # (T, 3)
+    a, b, c = (triangles[:, i] for i in range(3))  # (m, 3)
     normal = np.cross(b - a, c - a)
     twice_area = np.linalg.norm(normal, axis=1)
     unit = normal / np.where(twice_area > 0, twice_area, 1.0)[:, None]
-    offset = points[:, None, :] - a[None]  # (m, T, 3)
-    height = np.einsum("mtk,tk->mt", offset, unit)
-    foot = points[:, None, :] - height[..., None] * unit[None]
-    inside = np.ones(height.shape, dtype=bool)
+    height = np.einsum("mk,mk->m", points - a, unit)
+    foot = points - height[:, None] * unit
+    inside = twice_area > 0
     for start, end in ((a, b), (b, c), (c, a)):
-        side = np.einsum("mtk,tk->mt", np.cross(end - start, foot - start[None]), unit)
-        inside &= side >= 0
-    best = np.where(inside & (twice_area > 0), np.abs(height), np.inf)
+        inside &= np.einsum("mk,mk->m", np.cross(end - start, foot - start), unit) >= 0
+    best = np.where(inside, np.abs(height), np.inf)
     for start, end in ((a, b), (b, c), (c, a)):
         edge = end - start
-        length = np.maximum(np.einsum("tk,tk->t", edge, edge), 1e-300)
-        along = np.clip(np.einsum("mtk,tk->mt", points[:, None] - start[None], edge) / length, 0, 1)
-        nearest = start[None] + along[..., None] * edge[None]
-        best = np.minimum(best, np.linalg.norm(points[:, None] - nearest, axis=2))
+        length = np.maximum(np.einsum("mk,mk->m", edge, edge), 1e-300)
+        along = np.clip(np.einsum("mk,mk->m", points - start, edge) / length, 0, 1)
+        best = np.minimum(best, np.linalg.norm(points - start - along[:, None] * edge, axis=1))
     return best

@@ -41,12 +41,12 @@ def test_point_triangle_distance_is_the_nearest_point_of_the_triangle() -> None:
     u, v = np.meshgrid(np.linspace(0, 1, 301), np.linspace(0, 1, 301))
     keep = (u + v) <= 1
     u, v = u[keep], v[keep]
-    found = point_triangle_distance(points, triangles)
-    for t, (a, b, c) in enumerate(triangles):
+    for a, b, c in triangles:
+        found = point_triangle_distance(points, np.broadcast_to([a, b, c], (len(points), 3, 3)))
         dense = a + u[:, None] * (b - a) + v[:, None] * (c - a)
         brute = np.linalg.norm(points[:, None] - dense[None], axis=2).min(axis=1)
-        assert np.all(found[:, t] <= brute + 1e-9)  # never farther than a point of it
-        assert np.all(brute - found[:, t] < 0.02)  # the grid's own spacing
+        assert np.all(found <= brute + 1e-9)  # never farther than a point of it
+        assert np.all(brute - found < 0.02)  # the grid's own spacing
 
 
 def test_cloud_labels_equal_pybullet_with_a_body_per_point() -> None:
