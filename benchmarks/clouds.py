@@ -51,6 +51,7 @@ from deepcollide_core.spec import TrainingRequest
 from deepcollide_core.spheres import SphereChecker
 
 OUT = Path(__file__).parent / "out" / "clouds.json"
+ROUNDS = 5
 
 
 def _per_config_us(call: Callable[[Any], object], q: Any, repeats: int = 1) -> float:
@@ -93,7 +94,10 @@ def _train(scene_spec: GenerateSpec, train: int, epochs: int, registry: Registry
     return Predictor.load(registry, run_training(request, registry))
 
 
-def measure(size: int, args: argparse.Namespace, registry: Registry) -> dict[str, float]:
+def measure(
+    size: int, args: argparse.Namespace, registry: Registry
+) -> tuple[dict[str, float], Predictor, np.ndarray]:
+    """One cloud size's row, its trained predictor and the rows it was measured on."""
     spec = GenerateSpec(
         robots=args.robots, obstacles=args.furniture, arrangement="cell-points", seed=0, points=size
     )
@@ -126,11 +130,24 @@ def measure(size: int, args: argparse.Namespace, registry: Registry) -> dict[str
     predictor = _train(spec, args.train, args.epochs, registry)
     answered = predictor.predict_proba(q) >= 0.5
     row["model_accuracy"] = float((answered == truth).mean())
-    row["model_batch1_us"] = _per_config_us(predictor.predict_proba, q[:1], repeats=300)
-    big = np.resize(q, (5000, q.shape[1]))
-    predictor.predict_proba(big)
-    row["model_batch5000_us"] = _per_config_us(predictor.predict_proba, big, repeats=5)
-    return row
+    return row, predictor, q
+
+
+def time_models(measured: list[tuple[dict[str, float], Predictor, np.ndarray]]) -> None:
+    """Each size's network at batch 1 and 5 000, timed round-robin in `ROUNDS` rounds after
+    every size is trained (so drift of the machine's speed over the run hits all alike); the
+    median round is kept."""
+    times: dict[int, dict[str, list[float]]] = {
+        i: {"1": [], "5000": []} for i in range(len(measured))
+    }
+    for _ in range(ROUNDS):
+        for i, (_, predictor, q) in enumerate(measured):
+            big = np.resize(q, (5000, q.shape[1]))
+            times[i]["1"].append(_per_config_us(predictor.predict_proba, q[:1], repeats=100))
+            times[i]["5000"].append(_per_config_us(predictor.predict_proba, big, repeats=2))
+    for i, (row, _, _) in enumerate(measured):
+        row["model_batch1_us"] = float(np.median(times[i]["1"]))
+        row["model_batch5000_us"] = float(np.median(times[i]["5000"]))
 
 
 COLUMNS = [
@@ -171,12 +188,14 @@ def main() -> None:
     parser.add_argument("--train", type=int, default=20_000)
     parser.add_argument("--epochs", type=int, default=30)
     args = parser.parse_args()
-    rows = []
     with tempfile.TemporaryDirectory() as directory:
         registry = Registry(Path(directory))
+        measured = []
         for size in args.points:
-            rows.append(measure(size, args, registry))
-            print(table(rows[-1:]), flush=True)
+            measured.append(measure(size, args, registry))
+            print(table([measured[-1][0]]), flush=True)
+        time_models(measured)
+    rows = [row for row, _, _ in measured]
     print(table(rows))
     OUT.parent.mkdir(parents=True, exist_ok=True)
     OUT.write_text(json.dumps({"args": vars(args), "rows": rows}, indent=2))
