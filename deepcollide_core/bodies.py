@@ -14,7 +14,7 @@ from deepcollide_core.scene import (
     resolve_urdf,
 )
 
-__all__ = ["OBSTACLE_COLOUR", "add_obstacle", "show_points"]
+__all__ = ["MAX_SHOWN_POINTS", "OBSTACLE_COLOUR", "add_obstacle", "show_points"]
 
 OBSTACLE_COLOUR = (0.85, 0.35, 0.25, 1.0)
 
@@ -62,11 +62,13 @@ def add_obstacle(
 
 
 def show_points(client: int, cloud: PointsObstacle) -> None:
-    """Visual-only spheres for a cloud (a rendered scene shows it; nothing collides with them)."""
+    """Visual-only spheres for a cloud (a rendered scene shows it; nothing collides with them):
+    at most `MAX_SHOWN_POINTS`, evenly strided, since PyBullet builds each as a body."""
     shape = pybullet.createVisualShape(
         pybullet.GEOM_SPHERE, radius=cloud.radius, rgbaColor=OBSTACLE_COLOUR, physicsClientId=client
     )
-    points = [list(p) for p in cloud.points]
+    stride = -(-len(cloud.points) // MAX_SHOWN_POINTS)  # ceiling division
+    points = [list(p) for p in cloud.points[::stride]]
     for start in range(0, len(points), _BATCH_BODIES):
         pybullet.createMultiBody(
             baseMass=0,
@@ -76,5 +78,8 @@ def show_points(client: int, cloud: PointsObstacle) -> None:
         )
 
 
+MAX_SHOWN_POINTS = 20_000
+"""Points a rendered cloud shows: PyBullet builds each as a body, in time linear in their number,
+and a denser picture looks no different."""
 _BATCH_BODIES = 4096
 """Bodies per `createMultiBody(batchPositions=...)` call."""

@@ -13,6 +13,7 @@ from deepcollide_core.pipeline import run_training
 from deepcollide_core.planners.coalworld import CoalWorld
 from deepcollide_core.predictor import Predictor
 from deepcollide_core.registry import Registry
+from deepcollide_core.render import render_scene_png
 from deepcollide_core.scene import (
     MAX_CELL_FURNITURE,
     MAX_POINTS,
@@ -158,3 +159,9 @@ def test_the_paper_network_learns_a_point_cloud_cell(tmp_path: object) -> None:
     answered = predictor.predict_proba(q) >= 0.5
     majority = max(truth.mean(), 1 - truth.mean())
     assert (answered == truth.astype(bool)).mean() > majority + 0.1  # learned, not guessed
+
+
+def test_a_cell_renders_with_its_cloud() -> None:
+    scene = generate_cell(CELL.model_copy(update={"arrangement": "cell-points", "points": 300}))
+    image = render_scene_png(scene, width=64, height=48)
+    assert image.startswith(b"\x89PNG\r\n\x1a\n")

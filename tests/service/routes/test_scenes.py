@@ -135,3 +135,31 @@ def test_training_queue_cap_answers_429_with_retry_after(tiny_model: TinyModel) 
             published = client.post("/scenes", json=tiny_request().model_dump(mode="json"))
             assert published.status_code == 202
             assert published.json()["model_id"] == tiny_model.model_id
+
+
+def test_cells_are_accepted_for_the_kinds_that_take_them_and_422_for_the_pair_kind(
+    tmp_path: Path,
+) -> None:
+    cell = {"robots": 1, "obstacles": 2, "arrangement": "cell-points", "points": 500, "seed": 1}
+    request = {
+        "scene": {"generate": cell},
+        "dataset": {"train": 200, "test": 50, "calibration": 200},
+        "model": {"kind": "deepcollide", "params": {"epochs": 1, "hidden": 32, "frequencies": 2}},
+    }
+    with serve(settings_for(tmp_path)) as client:
+        created = client.post("/scenes", json=request)
+        assert created.status_code == 202, created.text
+        scene = resolve_scene(TrainingRequest.model_validate(request).scene)
+        assert created.json()["scene_id"] == scene.scene_id
+        (cloud,) = scene.obstacles
+        assert cloud.shape == "points"
+        refused = client.post("/scenes", json={**request, "model": {"kind": "deepcollide-links"}})
+        assert refused.status_code == 422
+        assert "use model kind 'deepcollide'" in refused.text
+        escaping = {
+            "robots": [{"urdf": "kuka_iiwa/model.urdf"}],
+            "obstacles": [{"shape": "mesh", "mesh": "../secrets.obj", "position": [1, 0, 0]}],
+        }
+        bad = client.post("/scenes", json={**request, "scene": escaping})
+        assert bad.status_code == 422
+        assert "inside pybullet_data" in bad.text
