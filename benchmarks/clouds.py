@@ -19,6 +19,7 @@ Prints one table, writes benchmarks/out/clouds.json. Timings are single runs on 
 machine: run alone and quote ratios measured in the same run.
 
     python benchmarks/clouds.py --points 1000 10000 100000 --train 5000 --epochs 20 --rows 1000
+    python benchmarks/clouds.py --points 4096        # the paper's 30 000 labels, default recipe
 """
 
 from __future__ import annotations
@@ -83,12 +84,17 @@ def _pybullet_bodies_us(scene: Scene, cloud: PointsObstacle, q: np.ndarray) -> f
         return _per_config_us(world.label, q)
 
 
-def _train(scene_spec: GenerateSpec, train: int, epochs: int, registry: Registry) -> Predictor:
+def _train(
+    scene_spec: GenerateSpec, train: int, epochs: int | None, registry: Registry
+) -> Predictor:
     request = TrainingRequest.model_validate(
         {
             "scene": {"generate": scene_spec.model_dump()},
             "dataset": {"train": train, "test": 1000, "calibration": 2000, "term_positives": 0},
-            "model": {"kind": "deepcollide", "params": {"epochs": epochs}},
+            "model": {
+                "kind": "deepcollide",
+                "params": {} if epochs is None else {"epochs": epochs},
+            },
         }
     )
     return Predictor.load(registry, run_training(request, registry))
@@ -185,8 +191,8 @@ def main() -> None:
     parser.add_argument("--bodies-rows", type=int, default=100)
     parser.add_argument("--bodies-max", type=int, default=10_000)
     parser.add_argument("--spheres-max", type=int, default=10_000)
-    parser.add_argument("--train", type=int, default=20_000)
-    parser.add_argument("--epochs", type=int, default=30)
+    parser.add_argument("--train", type=int, default=30_000, help="default: the paper's")
+    parser.add_argument("--epochs", type=int, default=None, help="default: the recipe's")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as directory:
         registry = Registry(Path(directory))

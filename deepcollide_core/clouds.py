@@ -69,10 +69,6 @@ class CloudContacts:
             offset += len(geometries) - 1
         self.num_links = offset
 
-    @property
-    def empty(self) -> bool:
-        return self.tree is None
-
     def depths(self, rotation: np.ndarray, position: np.ndarray) -> np.ndarray:
         """(n, robots) deepest penetration of each arm into any cloud point, metres (0: free),
         for n configurations' link frames: rotation (n, L, 3, 3), origin (n, L, 3)."""

@@ -152,7 +152,8 @@ class CollisionWorld(Closing):
             self.obstacles.append(body)
             self.obstacle_sizes[body] = obstacle_size(obstacle)
         self._robot_index = {body: r for r, body in enumerate(self.robots)}
-        self.clouds = CloudContacts(self.scene)
+        has_clouds = any(isinstance(o, PointsObstacle) for o in self.scene.obstacles)
+        self.clouds = CloudContacts(self.scene) if has_clouds else None  # reads every link hull
         self._cloud_size = min(
             (o.size for o in self.scene.obstacles if isinstance(o, PointsObstacle)), default=1.0
         )
@@ -188,14 +189,15 @@ class CollisionWorld(Closing):
         terms = np.zeros((n, len(self.term_names)), dtype=np.uint8)
         penetration = np.zeros(n, dtype=np.float32)
         ratio = np.zeros(n, dtype=np.float32)
-        frames = None if self.clouds.empty else np.zeros((n, self.clouds.num_links, 7))
+        clouds = self.clouds
+        frames = None if clouds is None else np.zeros((n, clouds.num_links, 7))
         for i in range(n):
             self.set_configuration(q[i])
             penetration[i], ratio[i] = self._contacts(terms[i])
             if frames is not None:
                 frames[i] = self._link_frames()
-        if frames is not None:
-            self._cloud_contacts(frames, terms, penetration, ratio)
+        if clouds is not None and frames is not None:
+            self._cloud_contacts(clouds, frames, terms, penetration, ratio)
         collision = terms.max(axis=1) if terms.shape[1] else np.zeros(n, dtype=np.uint8)
         return Labels(collision, terms, list(self.term_names), penetration, ratio)
 
@@ -231,7 +233,12 @@ class CollisionWorld(Closing):
         return np.asarray(rows, dtype=np.float64).reshape(-1, 7)
 
     def _cloud_contacts(
-        self, frames: np.ndarray, terms: np.ndarray, penetration: np.ndarray, ratio: np.ndarray
+        self,
+        clouds: CloudContacts,
+        frames: np.ndarray,
+        terms: np.ndarray,
+        penetration: np.ndarray,
+        ratio: np.ndarray,
     ) -> None:
         """Add the point clouds' contacts (clouds.py: exact, without a PyBullet body each) for
         the rows' link frames (n, L, 7)."""
@@ -239,7 +246,7 @@ class CollisionWorld(Closing):
         rotation = rotations_from_quaternions(frames[..., 3:].reshape(-1, 4)).reshape(
             n, links, 3, 3
         )
-        depth = self.clouds.depths(rotation, frames[..., :3])
+        depth = clouds.depths(rotation, frames[..., :3])
         for r in range(len(self.robots)):
             terms[depth[:, r] > 0, self._term_index[f"arm{r}-env"]] = 1
         deepest = depth.max(axis=1).astype(np.float32)
