@@ -10,6 +10,9 @@ seed 0, the camera's points set to 1 000 … 100 000), on the same uniform confi
 - Coal (a sphere per point in the obstacles' AABB tree, `planners.coalworld`);
 - the sphere checker (`spheres` kind: each point a sphere obstacle), up to `--spheres-max`
   points: µs per configuration and the collisions it misses (none: it is conservative);
+- one planner edge each (`--edges` 1.5 rad edges from free configurations, as
+  benchmarks/edges.py draws them, checked every 0.05 rad with early exit: PyBullet's and
+  Coal's point by point, the network's through `Predictor.check_segments` at 0.5), median µs;
 - the paper's network (`deepcollide` kind) trained through the pipeline on `--train` labelled
   rows of that scene (a small calibration split and no term top-up: no safety level is
   used): its accuracy against the labeler on `--rows` fresh rows and its time at batch 1 and
@@ -29,16 +32,18 @@ import json
 import tempfile
 import time
 from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pybullet
 import torch
+from edges import RESOLUTION, planner_edges, pybullet_edge
 
 from deepcollide_core.cells import generate_cell
 from deepcollide_core.pipeline import run_training
-from deepcollide_core.planners.coalworld import CoalWorld
+from deepcollide_core.planners.coalworld import CoalEdges, CoalWorld
 from deepcollide_core.predictor import Predictor
 from deepcollide_core.registry import Registry
 from deepcollide_core.scene import (
@@ -67,8 +72,22 @@ def _per_config_us(call: Callable[[Any], object], q: Any, repeats: int = 1) -> f
     return float(np.median(times)) / len(q) * 1e6
 
 
-def _pybullet_bodies_us(scene: Scene, cloud: PointsObstacle, q: np.ndarray) -> float:
-    """µs per configuration with a PyBullet sphere body per point (bodies added in batches)."""
+def _median_us(call: Callable[[Any], object], items: np.ndarray) -> float:
+    """Median µs of `call(item)` over the items (one warm-up call first)."""
+    call(items[0])
+    times = []
+    for item in items:
+        start = time.perf_counter()
+        call(item)
+        times.append(time.perf_counter() - start)
+    return float(np.median(times)) * 1e6
+
+
+def _pybullet_bodies_us(
+    scene: Scene, cloud: PointsObstacle, q: np.ndarray, edges: np.ndarray
+) -> tuple[float, float]:
+    """µs per configuration and per edge (early exit) with a PyBullet sphere body per point
+    (bodies added in batches)."""
     bodies = Scene(
         robots=scene.robots, obstacles=[SphereObstacle(radius=cloud.radius, position=(9, 9, 9))]
     )
@@ -81,7 +100,7 @@ def _pybullet_bodies_us(scene: Scene, cloud: PointsObstacle, q: np.ndarray) -> f
             pybullet.createMultiBody(
                 0, shape, batchPositions=points[start : start + 4096], physicsClientId=world.client
             )
-        return _per_config_us(world.label, q)
+        return _per_config_us(world.label, q), _median_us(partial(pybullet_edge, world), edges)
 
 
 def _train(
@@ -114,10 +133,14 @@ def measure(
         q = np.random.default_rng(7).uniform(world.lower, world.upper, (args.rows, world.dof))
         labeler_us = _per_config_us(world.label, q)
         truth = world.label(q).collision.astype(bool)
+        edges = planner_edges(world, args.edges, seed=3)
+        labeler_edge_us = _median_us(partial(pybullet_edge, world), edges)
     row: dict[str, float] = {"points": size, "collision_rate": float(truth.mean())}
-    row["labeler_us"] = labeler_us
+    row["labeler_us"], row["labeler_edge_us"] = labeler_us, labeler_edge_us
     if size <= args.bodies_max:
-        row["pybullet_bodies_us"] = _pybullet_bodies_us(scene, cloud, q[: args.bodies_rows])
+        row["pybullet_bodies_us"], row["pybullet_bodies_edge_us"] = _pybullet_bodies_us(
+            scene, cloud, q[: args.bodies_rows], edges
+        )
     start = time.perf_counter()
     coal = CoalWorld(scene)
     row["coal_setup_s"] = time.perf_counter() - start
@@ -125,6 +148,8 @@ def measure(
     row["coal_us"] = _per_config_us(coal.label, coal_rows)
     coal_agrees = float((coal.label(coal_rows) == truth[: args.coal_rows]).mean())
     row["coal_agreement"] = coal_agrees
+    coal_edges = CoalEdges(coal, RESOLUTION)
+    row["coal_edge_us"] = _median_us(lambda e: coal_edges.first_collision(e[0], e[1]), edges)
     if size <= args.spheres_max:
         checker = SphereChecker.for_scene(scene)
         with torch.inference_mode():
@@ -136,6 +161,9 @@ def measure(
     predictor = _train(spec, args.train, args.epochs, registry)
     answered = predictor.predict_proba(q) >= 0.5
     row["model_accuracy"] = float((answered == truth).mean())
+    row["model_edge_us"] = _median_us(
+        lambda e: predictor.check_segments(e[None], RESOLUTION, threshold=0.5), edges
+    )
     return row, predictor, q
 
 
@@ -163,6 +191,10 @@ COLUMNS = [
     ("pybullet_bodies_us", "PyBullet bodies µs", "{:.0f}"),
     ("coal_us", "Coal µs", "{:.0f}"),
     ("coal_agreement", "Coal = labels", "{:.2%}"),
+    ("labeler_edge_us", "labeler edge µs", "{:.0f}"),
+    ("pybullet_bodies_edge_us", "PyBullet bodies edge µs", "{:.0f}"),
+    ("coal_edge_us", "Coal edge µs", "{:.0f}"),
+    ("model_edge_us", "model edge µs", "{:.0f}"),
     ("spheres_us", "spheres µs", "{:.0f}"),
     ("spheres_missed", "spheres missed", "{:.0f}"),
     ("spheres_tnr", "spheres TNR", "{:.1%}"),
@@ -188,6 +220,7 @@ def main() -> None:
     parser.add_argument("--furniture", type=int, default=4)
     parser.add_argument("--rows", type=int, default=2000)
     parser.add_argument("--coal-rows", type=int, default=300)
+    parser.add_argument("--edges", type=int, default=30, help="1.5 rad edges from free starts")
     parser.add_argument("--bodies-rows", type=int, default=100)
     parser.add_argument("--bodies-max", type=int, default=10_000)
     parser.add_argument("--spheres-max", type=int, default=10_000)

@@ -77,17 +77,17 @@ def request(quick: bool, hidden: int | None) -> TrainingRequest:
     return requests(0, hidden=widths)[f"deepcollide-links, 30k labels{suffix}"]
 
 
-def planner_edges(world: CollisionWorld, predictor: Predictor, count: int, seed: int) -> np.ndarray:
+def planner_edges(world: CollisionWorld, count: int, seed: int) -> np.ndarray:
     """Edges (count, 2, dof) from free configurations toward targets 1.5 rad away."""
     rng = np.random.default_rng(seed)
     starts: list[np.ndarray] = []
     while len(starts) < count:
-        q = rng.uniform(predictor.lower, predictor.upper, (4 * count, predictor.dof))
+        q = rng.uniform(world.lower, world.upper, (4 * count, world.dof))
         starts.extend(q[~world.label(q).collision.astype(bool)])
     start = np.array(starts[:count])
     direction = rng.normal(size=start.shape)
     direction *= EDGE_RAD / np.abs(direction).max(axis=1, keepdims=True)
-    end = np.clip(start + direction, predictor.lower, predictor.upper)
+    end = np.clip(start + direction, world.lower, world.upper)
     return np.stack([start, end], axis=1)
 
 
@@ -218,7 +218,7 @@ def main(argv: list[str] | None = None) -> int:
     predictor = Predictor.load(registry, model_id)
     assert predictor.scene is not None
     with CollisionWorld(predictor.scene) as world:
-        edges = planner_edges(world, predictor, 64 if args.quick else args.edges, seed=0)
+        edges = planner_edges(world, 64 if args.quick else args.edges, seed=0)
         rows = measure(registry, model_id, world, edges)
         widths: list[dict[str, Any]] = [
             {"hidden": DEFAULT_HIDDEN, "model_id": model_id, "rows": rows}

@@ -234,7 +234,7 @@ def main(argv: list[str] | None = None) -> int:
     with CollisionWorld(predictor.scene) as world:
         exact_rows = rng.uniform(predictor.lower, predictor.upper, (PYBULLET_ROWS, predictor.dof))
         pybullet_us = world.seconds_per_configuration(exact_rows) * 1e6
-        edges = planner_edges(world, predictor, 200, seed=3)
+        edges = planner_edges(world, 200, seed=3)
         began = time.perf_counter()
         for edge in edges:
             pybullet_edge(world, edge)
