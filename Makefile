@@ -74,6 +74,7 @@ bench: ## Precision, speed and planning of the default model, then the paper set
 	$(PYTHON) benchmarks/beyond.py
 	$(PYTHON) benchmarks/serving.py
 	$(PYTHON) benchmarks/edges.py  # a planner's edges and small batches, beside PyBullet
+	$(PYTHON) benchmarks/clouds.py --points 1000 10000 100000 --train 5000 --epochs 20 --rows 1000
 	$(PYTHON) benchmarks/report.py  # docs/PERFORMANCE.md's tables from benchmarks/out/*.json
 
 figures: ## Regenerate docs/figures/scene.png (the paper's seed-0 21-DoF scene) and cell.png (TinyRenderer)

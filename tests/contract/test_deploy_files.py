@@ -358,6 +358,7 @@ def test_scripts_the_makefile_runs_exist() -> None:
         "benchmarks/beyond.py",
         "benchmarks/serving.py",
         "benchmarks/edges.py",
+        "benchmarks/clouds.py",
         "benchmarks/report.py",
     }
     for script in scripts:
