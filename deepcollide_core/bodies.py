@@ -1,4 +1,4 @@
-"""Static PyBullet bodies for a scene's obstacles (the labeler's world and the cells' cameras)."""
+"""Static PyBullet bodies for a scene's obstacles, collision and visual (`CollisionWorld`)."""
 
 from __future__ import annotations
 

@@ -156,7 +156,7 @@ def camera_cloud(
 ) -> np.ndarray:
     """(count, 3) points two cameras on opposite sides of `centre` see of the pieces."""
     hulls = [Hull.of_points(v) for piece in pieces for v in placed_vertices(piece)]
-    areas = np.array([_area(h) for h in hulls])
+    areas = np.array([h.face_areas.sum() for h in hulls])
     heading = rng.uniform(0, 2 * math.pi)
     seen = []
     for camera, share in enumerate((count // 2, count - count // 2)):
@@ -208,8 +208,3 @@ def _entry(hull: Hull, eye: np.ndarray, direction: np.ndarray) -> np.ndarray:
     parallel_outside = ((speed == 0) & (height[None] > 0)).any(axis=1)
     hit = (entering <= leaving) & (leaving > 0) & ~parallel_outside
     return np.where(hit, np.maximum(entering, 0.0), np.inf)
-
-
-def _area(hull: Hull) -> float:
-    a, b, c = (hull.triangles[:, i] for i in range(3))
-    return float(0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1).sum())

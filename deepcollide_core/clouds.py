@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from deepcollide_core.errors import InvalidInput
 from deepcollide_core.geometry.hulls import Hull
 from deepcollide_core.geometry.links import ConvexPiece, link_geometries
 from deepcollide_core.rotations import rotation_from_quaternion
@@ -46,14 +47,13 @@ class CloudContacts:
 
     def __init__(self, scene: Scene) -> None:
         clouds = [o for o in scene.obstacles if isinstance(o, PointsObstacle)]
+        if not clouds:
+            raise InvalidInput("cloud contacts need a scene with a point cloud")
         self.num_robots = len(scene.robots)
-        if clouds:
-            self.points = np.concatenate([np.asarray(c.points, dtype=np.float64) for c in clouds])
-            self.radii = np.concatenate([np.full(len(c.points), c.radius) for c in clouds])
-        else:
-            self.points, self.radii = np.zeros((0, 3)), np.zeros(0)
-        self.tree = cKDTree(self.points) if clouds else None
-        self.max_radius = float(self.radii.max(initial=0.0))
+        self.points = np.concatenate([np.asarray(c.points, dtype=np.float64) for c in clouds])
+        self.radii = np.concatenate([np.full(len(c.points), c.radius) for c in clouds])
+        self.tree = cKDTree(self.points)
+        self.max_radius = float(self.radii.max())
         self.pieces: list[_Piece] = []
         offset = 0
         for r, robot in enumerate(scene.robots):
@@ -74,8 +74,6 @@ class CloudContacts:
         for n configurations' link frames: rotation (n, L, 3, 3), origin (n, L, 3)."""
         n = len(position)
         depth = np.zeros((n, self.num_robots))
-        if self.tree is None or n == 0:
-            return depth
         for item in self.pieces:
             if item.link < 0:
                 rot = np.broadcast_to(item.base[0], (n, 3, 3))
@@ -84,12 +82,12 @@ class CloudContacts:
                 rot, pos = rotation[:, item.link], position[:, item.link]
             centres = np.einsum("nij,j->ni", rot, item.centre) + pos
             reach = item.bound + self.max_radius + item.piece.margin
-            found = self.tree.query_ball_point(centres, reach)
+            found = self.tree.query_ball_point(centres, reach, return_sorted=False)
             counts = np.fromiter((len(f) for f in found), dtype=np.int64, count=n)
             if not counts.any():
                 continue
             rows = np.repeat(np.arange(n), counts)
-            points = np.fromiter((j for f in found for j in f), dtype=np.int64, count=counts.sum())
+            points = np.concatenate([np.asarray(f, dtype=np.int64) for f in found if f])
             local = np.einsum("mji,mj->mi", rot[rows], self.points[points] - pos[rows])
             gap = self._signed_distance(item.piece, local, self.radii[points])
             piece_depth = self.radii[points] + item.piece.margin - gap
@@ -101,13 +99,12 @@ class CloudContacts:
     def _signed_distance(piece: ConvexPiece, local: np.ndarray, radii: np.ndarray) -> np.ndarray:
         """Distance from each point (m, 3, link frame) to the piece's hull, negative inside;
         exact wherever it decides a contact (+inf or a lower bound beyond radius + margin).
-        A screen of a few faces (`Hull.within`) drops most candidates before the full test."""
+        A screen of a few faces (`Hull.screened_plane_value`) drops most candidates before the
+        full plane test."""
         hull = piece.outer
         reach = radii + piece.margin
-        value = np.full(len(local), np.inf)
-        near = np.flatnonzero(hull.within(local, slack=float(reach.max())))
-        value[near] = hull.plane_value(local[near])
-        band = near[(value[near] > 0) & (value[near] < reach[near])]
+        value = hull.screened_plane_value(local, float(reach.max()))
+        band = np.flatnonzero((value > 0) & (value < reach))
         if len(band):
             value[band] = _hull_distance(hull, local[band])
         return value

@@ -31,6 +31,7 @@ __all__ = [
     "MAX_POINTS",
     "MESH_SUFFIXES",
     "MAX_ROBOTS",
+    "OTHER_KINDS_HINT",
     "OBSTACLE_BASE_DISTANCE",
     "OBSTACLE_SCALE",
     "OBSTACLE_SPACING",
@@ -196,7 +197,12 @@ Obstacle = Annotated[
     BoxObstacle | SphereObstacle | MeshObstacle | PointsObstacle, Field(discriminator="shape")
 ]
 PrimitiveObstacle = BoxObstacle | SphereObstacle
-"""What the geometric kinds (`deepcollide-links`, `spheres`) model."""
+"""What the pair kind (`deepcollide-links`) models."""
+OTHER_KINDS_HINT = (
+    "use model kind 'deepcollide' or 'fastron' (they learn any obstacle from its labels) or "
+    "'spheres'"
+)
+"""The kinds that take mesh and point-cloud obstacles, as the pair kind's refusals name them."""
 
 
 class Scene(StrictModel):
@@ -220,8 +226,7 @@ class Scene(StrictModel):
             if not isinstance(obstacle, PrimitiveObstacle):
                 raise InvalidInput(
                     f"obstacle {index} is a {obstacle.shape!r} obstacle, and {what} models box "
-                    f"and sphere obstacles only: use model kind 'deepcollide' or 'fastron' "
-                    f"(they learn any obstacle from its labels) or 'spheres'"
+                    f"and sphere obstacles only: {OTHER_KINDS_HINT}"
                 )
         return [o for o in self.obstacles if isinstance(o, PrimitiveObstacle)]
 

@@ -133,6 +133,9 @@ class CollisionWorld(Closing):
                     )
             self.robots.append(body)
         self.dof = sum(len(m) for m in self.movable)
+        self._links = [
+            list(range(pybullet.getNumJoints(body, physicsClientId=c))) for body in self.robots
+        ]  # every non-base link of each arm, in PyBullet's order
         limits = [
             (joint.lower, joint.upper)
             for robot in self.scene.robots
@@ -224,8 +227,7 @@ class CollisionWorld(Closing):
         """(L, 7) every arm's non-base link frame as PyBullet placed it: origin, quaternion."""
         c = self.client
         rows = []
-        for body in self.robots:
-            links = list(range(pybullet.getNumJoints(body, physicsClientId=c)))
+        for body, links in zip(self.robots, self._links, strict=True):
             states = pybullet.getLinkStates(
                 body, links, computeForwardKinematics=True, physicsClientId=c
             )

@@ -18,6 +18,7 @@ from deepcollide_core.cells import generate_cell
 from deepcollide_core.geometry.obstacles import object_pieces
 from deepcollide_core.scene import (
     CELL_ARRANGEMENTS,
+    OTHER_KINDS_HINT,
     GenerateSpec,
     MeshObstacle,
     Scene,
@@ -466,8 +467,7 @@ class TrainingRequest(StrictModel):
         elif self.scene.generate.arrangement in CELL_ARRANGEMENTS:
             raise ValueError(
                 f"arrangement {self.scene.generate.arrangement!r} places mesh or point-cloud "
-                f"obstacles, and {what} models box and sphere obstacles only: use model kind "
-                f"'deepcollide' or 'fastron' (they learn any obstacle from its labels) or 'spheres'"
+                f"obstacles, and {what} models box and sphere obstacles only: {OTHER_KINDS_HINT}"
             )
         return self
 

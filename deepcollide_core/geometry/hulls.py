@@ -77,21 +77,33 @@ class Hull:
         """Whether n·x + b ≤ slack for every face, for points (N, 3) → (N,) bool: exactly the
         points inside for slack 0; every point within `slack` of the hull (and a few farther,
         off its corners) otherwise."""
-        inside = (points @ self._screen[:, :3].T + self._screen[:, 3]).max(axis=1) <= slack
-        candidates = np.flatnonzero(inside)
+        return self.screened_plane_value(points, slack) <= slack
+
+    def screened_plane_value(self, points: np.ndarray, slack: float) -> np.ndarray:
+        """`plane_value` (N,) of the points a few faces (`_screen`) leave within `slack`; +inf
+        for the others, which some face already puts farther out than `slack`."""
+        value = np.full(len(points), np.inf)
+        screened = (points @ self._screen[:, :3].T + self._screen[:, 3]).max(axis=1)
+        candidates = np.flatnonzero(screened <= slack)
         for start in range(0, len(candidates), _CHUNK):
             rows = candidates[start : start + _CHUNK]
-            inside[rows] = self.plane_value(points[rows]) <= slack
-        return inside
+            value[rows] = self.plane_value(points[rows])
+        return value
 
     def plane_value(self, points: np.ndarray) -> np.ndarray:
         """max over faces of n·x + b for points (N, 3) → (N,): ≤ 0 exactly inside the hull."""
         return (points @ self.planes[:, :3].T + self.planes[:, 3]).max(axis=1)
 
+    @cached_property
+    def face_areas(self) -> np.ndarray:
+        """Area of each triangle (F,), square metres."""
+        a, b, c = (self.triangles[:, i] for i in range(3))
+        return 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+
     def sample_surface(self, rng: np.random.Generator, count: int) -> np.ndarray:
         """Area-weighted uniform points on the boundary, (count, 3)."""
         a, b, c = (self.triangles[:, i] for i in range(3))
-        areas = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+        areas = self.face_areas
         face = rng.choice(len(areas), size=count, p=areas / areas.sum())
         u, v = rng.random(count), rng.random(count)
         flip = u + v > 1
