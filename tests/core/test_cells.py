@@ -137,13 +137,20 @@ def test_the_sphere_checker_covers_meshes_and_clouds_without_missing_a_contact(
     assert (called & ~truth).mean() < 0.3  # and not everything called colliding
 
 
-def test_the_paper_network_learns_a_point_cloud_cell(tmp_path: object) -> None:
+@pytest.mark.parametrize(
+    "model",
+    [{"kind": "deepcollide", "params": {"epochs": 15, "hidden": 64}}, {"kind": "fastron"}],
+    ids=["deepcollide", "fastron"],
+)
+def test_the_configuration_space_kinds_learn_a_point_cloud_cell(
+    tmp_path: object, model: dict[str, object]
+) -> None:
     spec = CELL.model_copy(update={"arrangement": "cell-points", "points": 1000, "robots": 1})
     request = TrainingRequest.model_validate(
         {
             "scene": {"generate": spec.model_dump()},
             "dataset": {"train": 3000, "test": 300, "calibration": 1000},
-            "model": {"kind": "deepcollide", "params": {"epochs": 15, "hidden": 64}},
+            "model": model,
         }
     )
     registry = Registry(tmp_path)  # type: ignore[arg-type]
