@@ -13,16 +13,19 @@ seed 0, the camera's points set to 1 000 … 100 000), on the same uniform confi
 - one planner edge each (`--edges` 1.5 rad edges from free configurations, as
   benchmarks/edges.py draws them, checked every 0.05 rad with early exit: PyBullet's and
   Coal's point by point, the network's through `Predictor.check_segments` at 0.5), median µs;
-- the paper's network (`deepcollide` kind) trained through the pipeline on `--train` labelled
-  rows of that scene (a small calibration split and no term top-up: no safety level is
-  used): its accuracy against the labeler on `--rows` fresh rows and its time at batch 1 and
-  batch 5 000 (`Predictor.predict_proba`, torch threads as set).
+- each learned kind of `--kinds` trained through the pipeline on `--train` labelled rows of
+  that scene: the paper's network (`deepcollide`, "net" columns) and the pair networks
+  (`deepcollide-links`, "links" columns: its object network learns the cloud): accuracy
+  against the labeler on `--rows` fresh rows, one edge, batch 1 and batch 5 000
+  (`Predictor.predict_proba`, torch threads as set); for the pair kind also TPR and TNR at
+  the certified safety level 0.995 on those rows (certified on its 4 000-row calibration
+  split, no term top-up).
 
 Prints one table, writes benchmarks/out/clouds.json. Timings are single runs on a shared
 machine: run alone and quote ratios measured in the same run.
 
     python benchmarks/clouds.py --points 1000 10000 100000 --train 5000 --epochs 20 --rows 1000
-    python benchmarks/clouds.py --points 4096        # the paper's 30 000 labels, default recipe
+    python benchmarks/clouds.py --points 4096        # the paper's 30 000 labels, default recipes
 """
 
 from __future__ import annotations
@@ -103,26 +106,44 @@ def _pybullet_bodies_us(
         return _per_config_us(world.label, q), _median_us(partial(pybullet_edge, world), edges)
 
 
+KINDS = {"deepcollide": "net", "deepcollide-links": "links"}
+"""Each learned kind and the prefix of its columns."""
+SAFETY = 0.995
+
+
 def _train(
-    scene_spec: GenerateSpec, train: int, epochs: int | None, registry: Registry
+    scene_spec: GenerateSpec, kind: str, train: int, epochs: int | None, registry: Registry
 ) -> Predictor:
     request = TrainingRequest.model_validate(
         {
             "scene": {"generate": scene_spec.model_dump()},
-            "dataset": {"train": train, "test": 1000, "calibration": 2000, "term_positives": 0},
-            "model": {
-                "kind": "deepcollide",
-                "params": {} if epochs is None else {"epochs": epochs},
-            },
+            "dataset": {"train": train, "test": 1000, "calibration": 4000, "term_positives": 0},
+            "model": {"kind": kind, "params": {} if epochs is None else {"epochs": epochs}},
         }
     )
     return Predictor.load(registry, run_training(request, registry))
 
 
+def _model_columns(
+    predictor: Predictor, tag: str, q: np.ndarray, truth: np.ndarray, edges: np.ndarray
+) -> dict[str, float]:
+    """A trained kind's accuracy and edge time; the pair kind's certified TPR and TNR too."""
+    row = {f"{tag}_accuracy": float(((predictor.predict_proba(q) >= 0.5) == truth).mean())}
+    row[f"{tag}_edge_us"] = _median_us(
+        lambda e: predictor.check_segments(e[None], RESOLUTION, threshold=0.5), edges
+    )
+    if tag == "links":
+        called = predictor.predict_proba(q, margined=True) >= predictor.threshold_for(SAFETY, None)
+        row["links_tpr"] = float((called & truth).sum() / max(truth.sum(), 1))
+        row["links_tnr"] = float((~called & ~truth).sum() / max((~truth).sum(), 1))
+    return row
+
+
 def measure(
     size: int, args: argparse.Namespace, registry: Registry
-) -> tuple[dict[str, float], Predictor, np.ndarray]:
-    """One cloud size's row, its trained predictor and the rows it was measured on."""
+) -> tuple[dict[str, float], dict[str, Predictor], np.ndarray]:
+    """One cloud size's row, its trained predictors (by column prefix) and the rows it was
+    measured on."""
     spec = GenerateSpec(
         robots=args.robots, obstacles=args.furniture, arrangement="cell-points", seed=0, points=size
     )
@@ -158,30 +179,28 @@ def measure(
             row["spheres_us"] = _per_config_us(checker, tensor)
         row["spheres_missed"] = float((truth & ~called).sum())
         row["spheres_tnr"] = float((~called & ~truth).sum() / max((~truth).sum(), 1))
-    predictor = _train(spec, args.train, args.epochs, registry)
-    answered = predictor.predict_proba(q) >= 0.5
-    row["model_accuracy"] = float((answered == truth).mean())
-    row["model_edge_us"] = _median_us(
-        lambda e: predictor.check_segments(e[None], RESOLUTION, threshold=0.5), edges
-    )
-    return row, predictor, q
+    predictors = {}
+    for kind in args.kinds:
+        predictor = predictors[KINDS[kind]] = _train(spec, kind, args.train, args.epochs, registry)
+        row.update(_model_columns(predictor, KINDS[kind], q, truth, edges))
+    return row, predictors, q
 
 
-def time_models(measured: list[tuple[dict[str, float], Predictor, np.ndarray]]) -> None:
-    """Each size's network at batch 1 and 5 000, timed round-robin in `ROUNDS` rounds after
+def time_models(measured: list[tuple[dict[str, float], dict[str, Predictor], np.ndarray]]) -> None:
+    """Each size's models at batch 1 and 5 000, timed round-robin in `ROUNDS` rounds after
     every size is trained (so drift of the machine's speed over the run hits all alike); the
     median round is kept."""
-    times: dict[int, dict[str, list[float]]] = {
-        i: {"1": [], "5000": []} for i in range(len(measured))
-    }
+    times: dict[tuple[int, str, str], list[float]] = {}
     for _ in range(ROUNDS):
-        for i, (_, predictor, q) in enumerate(measured):
+        for i, (_, predictors, q) in enumerate(measured):
             big = np.resize(q, (5000, q.shape[1]))
-            times[i]["1"].append(_per_config_us(predictor.predict_proba, q[:1], repeats=100))
-            times[i]["5000"].append(_per_config_us(predictor.predict_proba, big, repeats=2))
-    for i, (row, _, _) in enumerate(measured):
-        row["model_batch1_us"] = float(np.median(times[i]["1"]))
-        row["model_batch5000_us"] = float(np.median(times[i]["5000"]))
+            for tag, predictor in predictors.items():
+                one = _per_config_us(predictor.predict_proba, q[:1], repeats=100)
+                many = _per_config_us(predictor.predict_proba, big, repeats=2)
+                times.setdefault((i, tag, "batch1"), []).append(one)
+                times.setdefault((i, tag, "batch5000"), []).append(many)
+    for (i, tag, batch), samples in times.items():
+        measured[i][0][f"{tag}_{batch}_us"] = float(np.median(samples))
 
 
 COLUMNS = [
@@ -194,13 +213,19 @@ COLUMNS = [
     ("labeler_edge_us", "labeler edge µs", "{:.0f}"),
     ("pybullet_bodies_edge_us", "PyBullet bodies edge µs", "{:.0f}"),
     ("coal_edge_us", "Coal edge µs", "{:.0f}"),
-    ("model_edge_us", "model edge µs", "{:.0f}"),
+    ("net_edge_us", "net edge µs", "{:.0f}"),
+    ("links_edge_us", "links edge µs", "{:.0f}"),
     ("spheres_us", "spheres µs", "{:.0f}"),
     ("spheres_missed", "spheres missed", "{:.0f}"),
     ("spheres_tnr", "spheres TNR", "{:.1%}"),
-    ("model_accuracy", "model acc.", "{:.2%}"),
-    ("model_batch1_us", "model b1 µs", "{:.0f}"),
-    ("model_batch5000_us", "model b5000 µs", "{:.1f}"),
+    ("net_accuracy", "net acc.", "{:.2%}"),
+    ("net_batch1_us", "net b1 µs", "{:.0f}"),
+    ("net_batch5000_us", "net b5000 µs", "{:.1f}"),
+    ("links_accuracy", "links acc.", "{:.2%}"),
+    ("links_tpr", f"links TPR @{SAFETY}", "{:.2%}"),
+    ("links_tnr", f"links TNR @{SAFETY}", "{:.2%}"),
+    ("links_batch1_us", "links b1 µs", "{:.0f}"),
+    ("links_batch5000_us", "links b5000 µs", "{:.1f}"),
 ]
 
 
@@ -226,6 +251,7 @@ def main() -> None:
     parser.add_argument("--spheres-max", type=int, default=10_000)
     parser.add_argument("--train", type=int, default=30_000, help="default: the paper's")
     parser.add_argument("--epochs", type=int, default=None, help="default: the recipe's")
+    parser.add_argument("--kinds", nargs="+", choices=list(KINDS), default=list(KINDS))
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as directory:
         registry = Registry(Path(directory))

@@ -9,7 +9,9 @@ touch; it agrees
 with the contact labeler (`simulation.CollisionWorld`) on every configuration the tests draw.
 
 It is also cheaper: the broadphase runs once per batch in torch, then each configuration is
-set once and only its few candidate pairs are queried (≈ 5 µs each). Distances above
+set once and only its few candidate pairs are queried (≈ 5 µs each). A mesh is a PyBullet
+body like a box; a link–cloud pair is measured by Coal against the cloud's spheres
+(`clouds.CloudDistances`: PyBullet would need a body per point). Distances above
 `MAX_DISTANCE` are not computed: they are stored as `MAX_DISTANCE` ("at least that far").
 Self-collision and floor contact are not modelled by the pair models, so they are refused.
 """
@@ -20,12 +22,14 @@ import numpy as np
 import pybullet
 import torch
 
+from deepcollide_core.clouds import CloudDistances
 from deepcollide_core.dataset import Clearances
 from deepcollide_core.errors import InvalidInput
+from deepcollide_core.geometry.obstacles import obstacle_size
 from deepcollide_core.kinematics import SceneKinematics
 from deepcollide_core.labeling import WorldFactory
 from deepcollide_core.linkpairs import PairLayout
-from deepcollide_core.scene import Scene
+from deepcollide_core.scene import PointsObstacle, Scene
 from deepcollide_core.simulation import CollisionWorld, LabelOptions, Labels
 from deepcollide_core.spec import TrainingRequest
 from deepcollide_core.types import Closing
@@ -60,8 +64,15 @@ class ClearanceWorld(Closing):
         self.dof, self.lower, self.upper = self.world.dof, self.world.lower, self.world.upper
         self.term_names = self.world.term_names
         self._bodies = [self.layout.robot_link(g) for g in range(self.layout.num_links)]
-        obstacles = scene.primitive_obstacles("the pair labeler")
-        self._sizes = np.array([o.size for o in obstacles], dtype=np.float32)
+        bodies = iter(self.world.obstacles)  # every obstacle but a cloud is a PyBullet body
+        self._obstacle_body = [
+            -1 if isinstance(o, PointsObstacle) else next(bodies) for o in scene.obstacles
+        ]
+        self._is_cloud = np.array(
+            [isinstance(o, PointsObstacle) for o in scene.obstacles] + [False]
+        )
+        self._clouds = CloudDistances(scene) if self._is_cloud.any() else None
+        self._sizes = np.array([obstacle_size(o) for o in scene.obstacles], dtype=np.float32)
 
     def close(self) -> None:
         self.world.close()
@@ -79,14 +90,21 @@ class ClearanceWorld(Closing):
         a = a_t[order].numpy().astype(np.int32)
         b = b_t[order].numpy().astype(np.int32)
         distance = np.full(len(row), MAX_DISTANCE, dtype=np.float32)
+        cloud = self._is_cloud[np.where(b < 0, -1 - b, -1)]  # a link–link pair reads the False
+        if self._clouds is not None and cloud.any():
+            pairs = (row[cloud], a[cloud].astype(np.int64), (-1 - b[cloud]).astype(np.int64))
+            measured = self._clouds.distances(rot.numpy(), pos.numpy(), pairs, MAX_DISTANCE)
+            distance[cloud] = measured
         starts = np.searchsorted(row, np.arange(len(q) + 1))
         world, c = self.world, self.world.client
         for i in range(len(q)):
             world.set_configuration(q[i])
             for k in range(starts[i], starts[i + 1]):
                 robot_a, link_a = self._bodies[a[k]]
+                if cloud[k]:
+                    continue
                 if b[k] < 0:
-                    body_b, link_b = world.obstacles[-1 - b[k]], -1
+                    body_b, link_b = self._obstacle_body[-1 - b[k]], -1
                 else:
                     robot_b, link_b = self._bodies[b[k]]
                     body_b = world.robots[robot_b]

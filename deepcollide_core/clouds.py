@@ -10,22 +10,30 @@ piece for the points within its bounding sphere plus radius and margin, then per
 point the piece's plane test (a point inside is at the negative distance of its largest
 plane value; one whose largest plane value exceeds radius + margin is free) and an exact
 point-to-triangle distance only for the thin band between the two.
+
+The pair labeler needs more than contacts: each link's signed distance to a cloud, up to a cap
+(`CloudDistances`). Coal measures it (each convex piece swept by the margin against the cloud's
+spheres in an AABB tree, exact), after a k-d tree query drops the pieces no point comes within
+the cap of. Coal's tree query stops at the first penetrating sphere, so a piece in contact is
+measured again by the plane test above: its deepest point, exactly.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import coal
 import numpy as np
 from scipy.spatial import cKDTree
 
 from deepcollide_core.errors import InvalidInput
+from deepcollide_core.geometry.coalshapes import convex_shape
 from deepcollide_core.geometry.hulls import Hull
 from deepcollide_core.geometry.links import ConvexPiece, link_geometries
 from deepcollide_core.rotations import rotation_from_quaternion
 from deepcollide_core.scene import PointsObstacle, Scene, resolve_urdf
 
-__all__ = ["CloudContacts", "point_triangle_distance"]
+__all__ = ["CloudContacts", "CloudDistances", "point_triangle_distance"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -89,25 +97,111 @@ class CloudContacts:
             rows = np.repeat(np.arange(n), counts)
             points = np.concatenate([np.asarray(f, dtype=np.int64) for f in found if f])
             local = np.einsum("mji,mj->mi", rot[rows], self.points[points] - pos[rows])
-            gap = self._signed_distance(item.piece, local, self.radii[points])
+            gap = _signed_distance(item.piece, local, self.radii[points])
             piece_depth = self.radii[points] + item.piece.margin - gap
             hit = piece_depth > 0
             np.maximum.at(depth[:, item.robot], rows[hit], piece_depth[hit])
         return depth
 
-    @staticmethod
-    def _signed_distance(piece: ConvexPiece, local: np.ndarray, radii: np.ndarray) -> np.ndarray:
-        """Distance from each point (m, 3, link frame) to the piece's hull, negative inside;
-        exact wherever it decides a contact (+inf or a lower bound beyond radius + margin).
-        A screen of a few faces (`Hull.screened_plane_value`) drops most candidates before the
-        full plane test."""
-        hull = piece.outer
-        reach = radii + piece.margin
-        value = hull.screened_plane_value(local, float(reach.max()))
-        band = np.flatnonzero((value > 0) & (value < reach))
-        if len(band):
-            value[band] = _hull_distance(hull, local[band])
-        return value
+
+def _signed_distance(piece: ConvexPiece, local: np.ndarray, radii: np.ndarray) -> np.ndarray:
+    """Distance from each point (m, 3, link frame) to the piece's hull, negative inside; exact
+    wherever it decides a contact (+inf or a lower bound beyond radius + margin). A screen of a
+    few faces (`Hull.screened_plane_value`) drops most candidates before the full plane test."""
+    hull = piece.outer
+    reach = radii + piece.margin
+    value = hull.screened_plane_value(local, float(reach.max()))
+    band = np.flatnonzero((value > 0) & (value < reach))
+    if len(band):
+        value[band] = _hull_distance(hull, local[band])
+    return value
+
+
+@dataclass(frozen=True, eq=False)
+class _Cloud:
+    """One cloud's points as Coal spheres in an AABB tree, and as a k-d tree."""
+
+    radius: float
+    tree: cKDTree
+    spheres: coal.DynamicAABBTreeCollisionManager
+    objects: list[coal.CollisionObject]  # kept alive: the manager holds pointers
+
+    @classmethod
+    def of(cls, cloud: PointsObstacle) -> _Cloud:
+        points = np.asarray(cloud.points, dtype=np.float64)
+        sphere = coal.Sphere(cloud.radius)
+        objects = [coal.CollisionObject(sphere, coal.Transform3s(np.eye(3), p)) for p in points]
+        spheres = coal.DynamicAABBTreeCollisionManager()
+        for placed in objects:
+            spheres.registerObject(placed)
+        spheres.setup()
+        return cls(cloud.radius, cKDTree(points), spheres, objects)
+
+    def deepest(
+        self, piece: ConvexPiece, rot: np.ndarray, pos: np.ndarray, middle: np.ndarray, bound: float
+    ) -> float:
+        """The signed distance (≤ 0) of a piece in contact, placed at (rot, pos), whose
+        bounding sphere (margin included) is at `middle` with radius `bound`."""
+        near = np.asarray(self.tree.query_ball_point(middle, bound + self.radius), dtype=np.int64)
+        local = (self.tree.data[near] - pos) @ rot
+        gap = _signed_distance(piece, local, np.full(len(near), self.radius))
+        return float((gap - self.radius - piece.margin).min())
+
+
+class CloudDistances:
+    """Signed distance (metres, negative: penetration) from links to a scene's clouds.
+
+    Links are numbered as `linkpairs.PairLayout` numbers them (robot-major, each base first),
+    and so are the obstacles (the scene's order)."""
+
+    def __init__(self, scene: Scene) -> None:
+        self.clouds = {
+            i: _Cloud.of(o) for i, o in enumerate(scene.obstacles) if isinstance(o, PointsObstacle)
+        }
+        self.links: list[list[tuple[ConvexPiece, coal.CollisionObject, np.ndarray, float]]] = []
+        for robot in scene.robots:
+            for geometry in link_geometries(resolve_urdf(robot.urdf)):
+                pieces = []
+                for piece in geometry.pieces:
+                    vertices = piece.outer.vertices
+                    centre = 0.5 * (vertices.min(axis=0) + vertices.max(axis=0))
+                    bound = float(np.linalg.norm(vertices - centre, axis=1).max()) + piece.margin
+                    placed = coal.CollisionObject(convex_shape(piece))
+                    pieces.append((piece, placed, centre, bound))
+                self.links.append(pieces)
+        self._callback = coal.DistanceCallBackDefault()
+        self._callback.data.request.enable_signed_distance = True
+
+    def distances(
+        self,
+        rotation: np.ndarray,
+        position: np.ndarray,
+        pairs: tuple[np.ndarray, np.ndarray, np.ndarray],
+        cap: float,
+    ) -> np.ndarray:
+        """The distance (m,) of each pair (row, global link, cloud obstacle index), at most
+        `cap`, for link frames rotation (n, G, 3, 3) and origin (n, G, 3)."""
+        row, link, obstacle = pairs
+        distance = np.full(len(row), cap)
+        callback = self._callback
+        listed = zip(row.tolist(), link.tolist(), obstacle.tolist(), strict=True)
+        for k, (r, g, o) in enumerate(listed):
+            cloud, rot, pos = self.clouds[o], rotation[r, g], position[r, g]
+            for piece, placed, centre, bound in self.links[g]:
+                middle = rot @ centre + pos
+                nearest, _ = cloud.tree.query(middle)
+                if nearest - bound - cloud.radius >= distance[k]:
+                    continue  # no point of the cloud comes closer than what is known
+                placed.setTransform(coal.Transform3s(rot, pos))
+                placed.computeAABB()
+                callback.data.result.clear()
+                callback.data.done = False
+                cloud.spheres.distance(placed, callback)
+                found = callback.data.result.min_distance
+                if found <= 0:  # in contact: the deepest point by the plane test
+                    found = cloud.deepest(piece, rot, pos, middle, bound)
+                distance[k] = min(distance[k], found)
+        return distance
 
 
 def _hull_distance(hull: Hull, points: np.ndarray) -> np.ndarray:

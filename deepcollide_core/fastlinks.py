@@ -1,9 +1,10 @@
 """The serving modules of `deepcollide-links`: the compiled CPU pass, and a torch path.
 
 On the CPU without gradients a call runs the compiled pass (linkskernel.py: kinematics,
-mid-phase and the three networks, float32), and edges are walked in it (linkedges.py). The
-torch path (`FastLinks.clearance`) serves GPUs, gradients and machines without numba; it is
-written for few, fat tensor operations:
+mid-phase and the box, sphere and link networks, float32), and edges are walked in it
+(linkedges.py). The torch path (`FastLinks.clearance`) serves GPUs, gradients, machines without
+numba and scenes whose links can meet a mesh or a cloud (the object network is not compiled);
+it is written for few, fat tensor operations:
 - link frames from `SceneKinematics.link_frames` (identical arms walked together), the bases
   joined by one concatenation and one gather;
 - one broadphase per obstacle kind against that kind's own bounds (no mask splitting later);
@@ -218,7 +219,13 @@ class FastLinks(nn.Module):
         self.box = _FastNet(nets["box"], points, count, False, dtype)  # type: ignore[arg-type]
         self.sphere = _FastNet(nets["sphere"], 3, count, False, dtype)  # type: ignore[arg-type]
         self.link = _FastNet(nets["link"], 2 * points, count, True, dtype)  # type: ignore[arg-type]
-        self.tables = kernel_tables(self) if linkskernel.available() else None
+        self.object = (
+            _FastNet(nets["object"], points, count, False, dtype)  # type: ignore[arg-type]
+            if "object" in nets
+            else None
+        )
+        compiles = linkskernel.available() and not len(layout.object_pairs)
+        self.tables = kernel_tables(self) if compiles else None
         self.compiled = (
             None if self.tables is None else linkskernel.compiled(self.tables, kernel_nets(self))
         )
@@ -240,7 +247,10 @@ class FastLinks(nn.Module):
         found = self.layout.candidates(rot, pos)
         links = rot.shape[1]
         rot, pos = rot.reshape(-1, 3, 3), pos.reshape(-1, 3)  # flat: configuration·G + link
-        kinds = [kind(found, rot, pos, links) for kind in (self._boxes, self._spheres, self._links)]
+        kinds = [
+            kind(found, rot, pos, links)
+            for kind in (self._boxes, self._spheres, self._objects, self._links)
+        ]
         proven = None
         if self.bounds is not None:
             rows = torch.cat([kind.row for kind in kinds])
@@ -297,6 +307,31 @@ class FastLinks(nn.Module):
             geometry = torch.matmul((cc - pp)[:, None], rr).squeeze(1)  # centre, link frame
             bias = self.sphere.type_rows.index_select(0, self.types.index_select(0, gg))
             return self._answer("sphere", self.sphere, geometry, size[:, None], bias)
+
+        return _Settled(row, bounds, network, self._env_margins(g))
+
+    def _objects(
+        self, found: Candidates, rot: torch.Tensor, pos: torch.Tensor, links: int
+    ) -> _Settled:
+        """The link–object (mesh or cloud) candidates: no coverings bound them (−∞, +∞), so
+        the network answers each one outside the configurations proved colliding."""
+        layout = self.layout
+        row, g, o = found.object_row, found.object_link, found.object_obstacle
+        flat = row * links + g
+        unbounded = torch.full(row.shape, torch.inf, device=rot.device)
+        bounds = None if self.bounds is None else (-unbounded, unbounded)
+
+        def network(at: torch.Tensor | None) -> torch.Tensor:
+            if self.object is None:  # no object in the scene: there are no such pairs
+                return torch.zeros(0, device=rot.device)
+            rr, pp, gg, oo = _picked(at, rot.index_select(0, flat), pos.index_select(0, flat), g, o)
+            points = torch.matmul(self.keypoints.index_select(0, gg), rr.transpose(1, 2))
+            centre = layout.obstacle_position.index_select(0, oo)
+            local = torch.matmul(points + (pp - centre)[:, None], layout.obstacle_rotation[oo])
+            shape = layout.obstacle_shape.index_select(0, oo)
+            size = torch.nn.functional.one_hot(shape, len(layout.object_shapes)).float()
+            bias = self.object.type_rows.index_select(0, self.types.index_select(0, gg))
+            return self._answer("object", self.object, local.flatten(1), size, bias)
 
         return _Settled(row, bounds, network, self._env_margins(g))
 

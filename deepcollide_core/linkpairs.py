@@ -9,7 +9,9 @@ Each link is summarised once per URDF (`link_shapes`): a bounding sphere that co
 PyBullet hulls inflated by the collision margin, and `KEYPOINTS` points in the link frame (the
 centre of its bounding box and the two extremes along each principal axis) that the pair
 networks read the link's pose from. `PairLayout` holds a scene's links and obstacles as tensors
-and finds the candidate pairs of a batch of link frames (`candidates`).
+and finds the candidate pairs of a batch of link frames (`candidates`). A mesh or a point cloud
+is an "object": a frame of its own and a bounding sphere about its origin
+(`geometry.obstacles.object_frame`), whatever its triangles or points.
 
 Global link indices run robot-major with each robot's base link first, then PyBullet's link
 order (`SceneKinematics.link_frames` plus the base), so global link g of robot r is local
@@ -30,10 +32,11 @@ from torch import nn
 
 from deepcollide_core.errors import InvalidInput
 from deepcollide_core.geometry.links import link_geometries
+from deepcollide_core.geometry.obstacles import object_frame
 from deepcollide_core.geometry.reach import static_reach
 from deepcollide_core.kinematics import SceneKinematics
 from deepcollide_core.rotations import rotation_from_quaternion
-from deepcollide_core.scene import BoxObstacle, Scene, resolve_urdf
+from deepcollide_core.scene import BoxObstacle, Scene, SphereObstacle, resolve_urdf
 
 __all__ = [
     "BROADPHASE_MARGIN",
@@ -136,9 +139,10 @@ def obstacle_code(obstacle: int) -> int:
 class Candidates:
     """The candidate pairs of a batch, as index tensors (all on the frames' device).
 
-    Per kind of pair: the configuration (`*_row`) and the pair. Link–box and link–sphere
-    pairs: global link `*_link`, obstacle `*_obstacle` (its index in the scene). Link–link
-    pairs: global links `link_a`, `link_b` of different robots, a's robot first.
+    Per kind of pair: the configuration (`*_row`) and the pair. Link–box, link–sphere and
+    link–object (mesh or cloud) pairs: global link `*_link`, obstacle `*_obstacle` (its index
+    in the scene). Link–link pairs: global links `link_a`, `link_b` of different robots, a's
+    robot first.
     """
 
     box_row: torch.Tensor
@@ -147,15 +151,19 @@ class Candidates:
     sphere_row: torch.Tensor
     sphere_link: torch.Tensor
     sphere_obstacle: torch.Tensor
+    object_row: torch.Tensor
+    object_link: torch.Tensor
+    object_obstacle: torch.Tensor
     link_row: torch.Tensor
     link_a: torch.Tensor
     link_b: torch.Tensor
 
     def pairs(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(row, a, b) of every pair, obstacles coded as `b` < 0 (`obstacle_code`)."""
-        row = torch.cat([self.box_row, self.sphere_row, self.link_row])
-        a = torch.cat([self.box_link, self.sphere_link, self.link_a])
-        b = torch.cat([-1 - self.box_obstacle, -1 - self.sphere_obstacle, self.link_b])
+        row = torch.cat([self.box_row, self.sphere_row, self.object_row, self.link_row])
+        a = torch.cat([self.box_link, self.sphere_link, self.object_link, self.link_a])
+        obstacles = (self.box_obstacle, self.sphere_obstacle, self.object_obstacle)
+        b = torch.cat([*(-1 - o for o in obstacles), self.link_b])
         return row, a, b
 
 
@@ -166,7 +174,7 @@ class PairLayout(nn.Module):
     finds the pairs whose bounding spheres overlap. Every buffer derives from the scene and the
     link shapes (a model's config), so none is stored with a model's weights. The link types
     (distinct (URDF, link) shapes) index the pair networks' one-hot inputs, so identical arms
-    share what they learn.
+    share what they learn; so do the object shapes (`object_shapes`, `obstacle_shape`).
     """
 
     link_type: torch.Tensor
@@ -181,10 +189,14 @@ class PairLayout(nn.Module):
     obstacle_radius: torch.Tensor
     obstacle_is_box: torch.Tensor
     obstacle_is_cube: torch.Tensor
+    obstacle_is_object: torch.Tensor
+    obstacle_shape: torch.Tensor
     box_pairs: torch.Tensor
     box_reach: torch.Tensor
     sphere_pairs: torch.Tensor
     sphere_reach: torch.Tensor
+    object_pairs: torch.Tensor
+    object_reach: torch.Tensor
     link_pairs: torch.Tensor
     link_reach: torch.Tensor
     base_rotation: torch.Tensor
@@ -199,7 +211,7 @@ class PairLayout(nn.Module):
         """`shapes`: the link types to use (a stored model's), in type order; by default
         `link_shapes` of the scene's URDFs in order of first appearance."""
         super().__init__()
-        obstacles = scene.primitive_obstacles("the deepcollide-links kind")
+        obstacles = scene.obstacles
         if shapes is None:
             found = {(s.urdf, s.link): s for r in scene.robots for s in link_shapes(r.urdf)}
             shapes = list(found.values())
@@ -229,41 +241,57 @@ class PairLayout(nn.Module):
             "type_keypoints",
             torch.tensor([t.keypoints for t in types], dtype=f32),
         )
-        rotation = [rotation_from_quaternion(o.orientation) for o in obstacles]
-        half = [
-            list(o.half_extents) if isinstance(o, BoxObstacle) else [o.radius] * 3
-            for o in obstacles
-        ]
-        bound = [
-            math.hypot(*o.half_extents) if isinstance(o, BoxObstacle) else o.radius
-            for o in obstacles
-        ]
-        is_box = [isinstance(o, BoxObstacle) for o in obstacles]
-        is_cube = [b and max(h) - min(h) <= 1e-9 for b, h in zip(is_box, half, strict=True)]
-        positions = [list(o.position) for o in obstacles]
+        kind = [_kind(obstacle) for obstacle in obstacles]
+        self.object_shapes: list[str] = []  # distinct object shapes, in order of appearance
+        rotation, half, bound, positions, shape = [], [], [], [], []
+        for i, obstacle in enumerate(obstacles):
+            if isinstance(obstacle, BoxObstacle):
+                rotation.append(rotation_from_quaternion(obstacle.orientation))
+                half.append(list(obstacle.half_extents))
+                bound.append(math.hypot(*obstacle.half_extents))
+                positions.append(list(obstacle.position))
+                shape.append(-1)
+            elif isinstance(obstacle, SphereObstacle):
+                rotation.append(rotation_from_quaternion(obstacle.orientation))
+                half.append([obstacle.radius] * 3)
+                bound.append(obstacle.radius)
+                positions.append(list(obstacle.position))
+                shape.append(-1)
+            else:
+                frame = object_frame(obstacle, i)
+                if frame.shape not in self.object_shapes:
+                    self.object_shapes.append(frame.shape)
+                rotation.append(frame.rotation)
+                half.append([0.0] * 3)
+                bound.append(frame.bound)
+                positions.append(frame.origin.tolist())
+                shape.append(self.object_shapes.index(frame.shape))
+        is_cube = [k == "box" and max(h) - min(h) <= 1e-9 for k, h in zip(kind, half, strict=True)]
         self._constant("obstacle_position", torch.tensor(positions, dtype=f32).reshape(-1, 3))
         self._constant(
             "obstacle_rotation", torch.tensor(np.array(rotation), dtype=f32).reshape(-1, 3, 3)
         )
         self._constant("obstacle_half_extents", torch.tensor(half, dtype=f32).reshape(-1, 3))
         self._constant("obstacle_radius", torch.tensor(bound, dtype=f32))
-        self._constant("obstacle_is_box", torch.tensor(is_box, dtype=torch.bool))
+        self._constant("obstacle_is_box", torch.tensor([k == "box" for k in kind]).bool())
         self._constant("obstacle_is_cube", torch.tensor(is_cube, dtype=torch.bool))
+        self._constant("obstacle_is_object", torch.tensor([k == "object" for k in kind]).bool())
+        self._constant("obstacle_shape", torch.tensor(shape, dtype=torch.long))
         collides = [types[t].collides for t in link_type]
         anchors, reaches = _static_reach(kinematics, link_type, link_robot, self.offsets, types)
         obstacle_at = np.array(positions, dtype=np.float64).reshape(-1, 3)
-        for kind, wanted in (("box", True), ("sphere", False)):
+        for wanted in ("box", "sphere", "object"):
             pairs, reach = [], []
             for g in range(self.num_links):
                 for o in range(self.num_obstacles):
-                    if not collides[g] or is_box[o] != wanted:
+                    if not collides[g] or kind[o] != wanted:
                         continue
                     gap = float(np.linalg.norm(anchors[g] - obstacle_at[o]))
                     if gap <= reaches[g] + bound[o] + BROADPHASE_MARGIN:  # can ever meet
                         pairs.append((g, o))
                         reach.append(types[link_type[g]].radius + bound[o] + BROADPHASE_MARGIN)
-            self._constant(f"{kind}_pairs", torch.tensor(pairs, dtype=torch.long).reshape(-1, 2))
-            self._constant(f"{kind}_reach", torch.tensor(reach, dtype=f32))
+            self._constant(f"{wanted}_pairs", torch.tensor(pairs, dtype=torch.long).reshape(-1, 2))
+            self._constant(f"{wanted}_reach", torch.tensor(reach, dtype=f32))
         links, link_reach = [], []
         for a in range(self.num_links):
             for b in range(self.num_links):
@@ -307,6 +335,7 @@ class PairLayout(nn.Module):
         for pairs, reach in (
             (self.box_pairs, self.box_reach),
             (self.sphere_pairs, self.sphere_reach),
+            (self.object_pairs, self.object_reach),
         ):
             points = self.obstacle_position.to(dtype).index_select(0, pairs[:, 1])
             gap = centres.index_select(1, pairs[:, 0]) - points  # (n, P, 3)
@@ -324,6 +353,13 @@ class PairLayout(nn.Module):
         """(robot, PyBullet link index) of global link g."""
         robot = int(self.link_robot[g])
         return robot, g - self.offsets[robot] - 1
+
+
+def _kind(obstacle: object) -> str:
+    """Which pair network an obstacle meets: "box", "sphere" or "object" (a mesh or cloud)."""
+    if isinstance(obstacle, BoxObstacle):
+        return "box"
+    return "sphere" if isinstance(obstacle, SphereObstacle) else "object"
 
 
 def _static_reach(

@@ -31,7 +31,6 @@ __all__ = [
     "MAX_POINTS",
     "MESH_SUFFIXES",
     "MAX_ROBOTS",
-    "OTHER_KINDS_HINT",
     "OBSTACLE_BASE_DISTANCE",
     "OBSTACLE_SCALE",
     "OBSTACLE_SPACING",
@@ -44,7 +43,6 @@ __all__ = [
     "GenerateSpec",
     "MeshObstacle",
     "PointsObstacle",
-    "PrimitiveObstacle",
     "Obstacle",
     "Quaternion",
     "Robot",
@@ -196,13 +194,6 @@ class PointsObstacle(StrictModel):
 Obstacle = Annotated[
     BoxObstacle | SphereObstacle | MeshObstacle | PointsObstacle, Field(discriminator="shape")
 ]
-PrimitiveObstacle = BoxObstacle | SphereObstacle
-"""What the pair kind (`deepcollide-links`) models."""
-OTHER_KINDS_HINT = (
-    "use model kind 'deepcollide' or 'fastron' (they learn any obstacle from its labels) or "
-    "'spheres'"
-)
-"""The kinds that take mesh and point-cloud obstacles, as the pair kind's refusals name them."""
 
 
 class Scene(StrictModel):
@@ -217,18 +208,6 @@ class Scene(StrictModel):
         if total > MAX_POINTS:
             raise ValueError(f"the scene's point clouds hold {total} points; at most {MAX_POINTS}")
         return self
-
-    def primitive_obstacles(self, what: str) -> list[PrimitiveObstacle]:
-        """The obstacles, all boxes and spheres; a mesh or a cloud is refused, since `what`
-        models boxes and spheres only (the configuration-space kinds learn any obstacle, the
-        sphere checker covers them conservatively)."""
-        for index, obstacle in enumerate(self.obstacles):
-            if not isinstance(obstacle, PrimitiveObstacle):
-                raise InvalidInput(
-                    f"obstacle {index} is a {obstacle.shape!r} obstacle, and {what} models box "
-                    f"and sphere obstacles only: {OTHER_KINDS_HINT}"
-                )
-        return [o for o in self.obstacles if isinstance(o, PrimitiveObstacle)]
 
     @property
     def scene_id(self) -> str:

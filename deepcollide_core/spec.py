@@ -18,7 +18,6 @@ from deepcollide_core.cells import generate_cell
 from deepcollide_core.geometry.obstacles import object_pieces
 from deepcollide_core.scene import (
     CELL_ARRANGEMENTS,
-    OTHER_KINDS_HINT,
     GenerateSpec,
     MeshObstacle,
     Scene,
@@ -57,7 +56,6 @@ __all__ = [
     "SpheresSpec",
     "TERM_TOP_UP_FACTOR",
     "TrainingRequest",
-    "GEOMETRIC_KINDS",
     "UPLOAD_KINDS",
     "resolve_scene",
 ]
@@ -398,10 +396,6 @@ UPLOAD_KINDS: tuple[ModelKind, ...] = ("deepcollide", "fastron")
 first is the default there): the pair and sphere kinds place obstacles the upload does not
 have, and the composite kind needs per-term labels."""
 
-GEOMETRIC_KINDS: tuple[ModelKind, ...] = ("deepcollide-links",)
-"""Kinds built on box and sphere obstacles only (`Scene.primitive_obstacles`); the sphere
-checker covers meshes by boxes and clouds by spheres."""
-
 DEFAULT_MODEL_KIND: ModelKind = "deepcollide-links"
 """What a request without `model` trains: the most accurate kind (README, Results)."""
 DEFAULT_DATASETS: dict[ModelKind, DatasetSpec] = {
@@ -452,23 +446,6 @@ class TrainingRequest(StrictModel):
             for obstacle in self.scene.obstacles:
                 if isinstance(obstacle, MeshObstacle):
                     object_pieces(obstacle)
-        return self
-
-    @model_validator(mode="after")
-    def _geometric_kinds_have_primitives(self) -> TrainingRequest:
-        """The pair kind models boxes and spheres; meshes and clouds are learned by the
-        configuration-space kinds and covered by the sphere checker (checked without running
-        the generator)."""
-        if self.model.kind not in GEOMETRIC_KINDS:
-            return self
-        what = f"model kind {self.model.kind!r}"
-        if isinstance(self.scene, Scene):
-            self.scene.primitive_obstacles(what)
-        elif self.scene.generate.arrangement in CELL_ARRANGEMENTS:
-            raise ValueError(
-                f"arrangement {self.scene.generate.arrangement!r} places mesh or point-cloud "
-                f"obstacles, and {what} models box and sphere obstacles only: {OTHER_KINDS_HINT}"
-            )
         return self
 
     @model_validator(mode="after")

@@ -23,11 +23,20 @@ from deepcollide_core.scene import (
     MESH_SUFFIXES,
     MeshObstacle,
     Obstacle,
+    PointsObstacle,
     resolve_data_file,
     resolve_urdf,
 )
 
-__all__ = ["BoundingBox", "bounding_boxes", "object_pieces", "obstacle_size", "placed_vertices"]
+__all__ = [
+    "BoundingBox",
+    "ObjectFrame",
+    "bounding_boxes",
+    "object_frame",
+    "object_pieces",
+    "obstacle_size",
+    "placed_vertices",
+]
 
 
 def object_pieces(obstacle: MeshObstacle) -> tuple[ConvexPiece, ...]:
@@ -91,3 +100,32 @@ def bounding_boxes(obstacle: MeshObstacle) -> list[BoundingBox]:
         centre = rotation @ (0.5 * (low + high))
         boxes.append(BoundingBox(rotation, centre, 0.5 * (high - low) + piece.margin))
     return boxes
+
+
+@dataclass(frozen=True)
+class ObjectFrame:
+    """Where the pair networks read a mesh or a cloud from: a rigid frame (`rotation` frame →
+    world, `origin`), the radius around the origin that holds the obstacle as it collides
+    (`bound`, margin or point radius included), and `shape`, a key equal for obstacles of one
+    shape (a mesh file at one scale; each cloud is its own shape), which share what they learn."""
+
+    rotation: np.ndarray
+    origin: np.ndarray
+    bound: float
+    shape: str
+
+
+def object_frame(obstacle: MeshObstacle | PointsObstacle, index: int) -> ObjectFrame:
+    """A mesh in its own pose; a cloud (`index`: its place in the scene) at its centroid,
+    axis-aligned."""
+    if isinstance(obstacle, PointsObstacle):
+        points = np.asarray(obstacle.points, dtype=np.float64)
+        origin = points.mean(axis=0)
+        bound = float(np.linalg.norm(points - origin, axis=1).max()) + obstacle.radius
+        return ObjectFrame(np.eye(3), origin, bound, f"cloud {index}")
+    origin = np.asarray(obstacle.position, dtype=np.float64)
+    vertices = np.concatenate(placed_vertices(obstacle))
+    margin = max(piece.margin for piece in object_pieces(obstacle))
+    bound = float(np.linalg.norm(vertices - origin, axis=1).max()) + margin
+    rotation = rotation_from_quaternion(obstacle.orientation)
+    return ObjectFrame(rotation, origin, bound, f"{obstacle.source} x{obstacle.scale:g}")

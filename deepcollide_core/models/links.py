@@ -7,11 +7,15 @@ candidate pair and answers the configuration's clearance: the smallest predicted
 metres (+`MAX_DISTANCE` with no candidate). Its logit is −clearance / `LOGIT_METRES`, so
 P(collision) = 0.5 at zero clearance and every threshold is a clearance margin.
 
-Three networks, each shared by every pair of its type (and so by identical arms):
+Four networks, each shared by every pair of its type (and so by identical arms):
 - box: the link's keypoints in the box's frame. A box is its own image under the rotations of
   its symmetry group, so the keypoints are first rotated into one fundamental domain (the 24
   rotations of a cube, the 4 half-turns of any box): one sample stands for all its images.
 - sphere: the sphere's centre in the link's frame (the distance is a function of it alone).
+- object (a mesh or a point cloud): the link's keypoints in the object's frame
+  (`geometry.obstacles.object_frame`) and the one-hot object shape: it learns the obstacle's
+  distance field, so it costs per pair what a box costs, whatever the triangles or points.
+  No coverings settle these pairs: the network answers them all.
 - link–link: each link's keypoints in the other's frame, the lower link type first.
 With sphere coverings in its config, a certified mid-phase (models/midphase.py) settles the
 pairs whose sign the coverings decide; the networks answer only the ambiguous rest.
@@ -70,10 +74,11 @@ CLEARANCE_UNIT = 0.05
 LOGIT_METRES = 0.0025
 """Clearance (metres) per logit unit: 2.5 mm of clearance is P(collision) = 0.27."""
 
-NetName = Literal["box", "sphere", "link"]
-NET_NAMES: tuple[NetName, ...] = ("box", "sphere", "link")
-_GEOMETRY_DIM = {"box": 3 * KEYPOINTS, "sphere": 3, "link": 6 * KEYPOINTS}
+NetName = Literal["box", "sphere", "object", "link"]
+NET_NAMES: tuple[NetName, ...] = ("box", "sphere", "object", "link")
+_GEOMETRY_DIM = {"box": 3 * KEYPOINTS, "sphere": 3, "object": 3 * KEYPOINTS, "link": 6 * KEYPOINTS}
 _SIZE_DIM = {"box": 3, "sphere": 1, "link": 0}
+"""The obstacle-size inputs; an object's is its one-hot shape (`PairLayout.object_shapes`)."""
 
 
 class Fourier(nn.Module):
@@ -174,7 +179,9 @@ class LinksConfig:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> LinksConfig:
         try:
-            config = cls(**data)
+            # Models stored before object obstacles existed have no object network.
+            trained = {"object": False, **data.get("trained", {})}
+            config = cls(**{**data, "trained": trained})
             if set(config.trained) != set(NET_NAMES):
                 raise ValueError(f"trained must name {NET_NAMES}, got {sorted(config.trained)}")
             if any(not math.isfinite(m) or m < 0 for m in config.term_margins.values()):
@@ -212,19 +219,21 @@ class LinksHead(nn.Module):
         fits = {urdf: SphereModel.from_dict(fit) for urdf, fit in config.spheres.items()}
         self.bounds = SphereBounds(types, fits) if fits else None
         num_types = len(types)
-        extra = {"box": num_types, "sphere": num_types, "link": 2 * num_types}
+        size = {**_SIZE_DIM, "object": len(self.layout.object_shapes)}
+        extra = {"box": num_types, "sphere": num_types, "object": num_types, "link": 2 * num_types}
         self.nets = nn.ModuleDict(
             {
                 name: PairNet(
                     _GEOMETRY_DIM[name],
-                    _SIZE_DIM[name] + extra[name],
+                    size[name] + extra[name],
                     config.sphere_octaves if name == "sphere" else config.octaves,
                     config.hidden,
                     config.depth,
                 )
                 for name in NET_NAMES
+                if name != "object" or self.layout.object_shapes
             }
-        )
+        )  # no object network without meshes or clouds: such models store what they did
 
     def to_config(self) -> dict[str, Any]:
         return self.config.to_dict()
@@ -305,14 +314,20 @@ class LinksHead(nn.Module):
             else:
                 ob = o[where]
                 centre = layout.obstacle_position[ob].to(rot.dtype)
-                if name == "box":
-                    points = _world(rot_a, pos_a, layout.type_keypoints[type_a].to(rot.dtype))
-                    in_box = _local(layout.obstacle_rotation[ob].to(rot.dtype), centre, points)
-                    geometry = canonical_box_frame(in_box, layout.obstacle_is_cube[ob]).flatten(1)
-                    size = layout.obstacle_half_extents[ob].to(rot.dtype)
-                else:
+                if name == "sphere":
                     geometry = _local(rot_a, pos_a, centre[:, None]).flatten(1)
                     size = layout.obstacle_radius[ob, None].to(rot.dtype)
+                else:  # the link's keypoints in the box's or the object's frame
+                    points = _world(rot_a, pos_a, layout.type_keypoints[type_a].to(rot.dtype))
+                    local = _local(layout.obstacle_rotation[ob].to(rot.dtype), centre, points)
+                    if name == "box":
+                        geometry = canonical_box_frame(local, layout.obstacle_is_cube[ob])
+                        size = layout.obstacle_half_extents[ob].to(rot.dtype)
+                    else:
+                        geometry = local
+                        shapes = torch.eye(len(layout.object_shapes), dtype=rot.dtype)
+                        size = shapes.to(rot.device)[layout.obstacle_shape[ob]]  # one-hot
+                    geometry = geometry.flatten(1)
                 extra = torch.cat([size, F.one_hot(type_a, num_types).to(rot.dtype)], dim=1)
             out[name] = (where, PairInputs(r, geometry, extra.to(rot.dtype)))
         return out
@@ -320,8 +335,15 @@ class LinksHead(nn.Module):
     def kinds(self, b: torch.Tensor) -> dict[NetName, torch.Tensor]:
         """The positions of each network's pairs in a pair list (its `b` column)."""
         obstacle = b < 0
-        is_box = obstacle & self.layout.obstacle_is_box[(-1 - b).clamp(min=0)]
-        masks = {"box": is_box, "sphere": obstacle & ~is_box, "link": ~obstacle}
+        o = (-1 - b).clamp(min=0)
+        is_box = obstacle & self.layout.obstacle_is_box[o]
+        is_object = obstacle & self.layout.obstacle_is_object[o]
+        masks = {
+            "box": is_box,
+            "sphere": obstacle & ~is_box & ~is_object,
+            "object": is_object,
+            "link": ~obstacle,
+        }
         return {name: mask.nonzero().flatten() for name, mask in masks.items()}  # type: ignore[misc]
 
     def pair_bounds(
@@ -339,6 +361,8 @@ class LinksHead(nn.Module):
             return lb, ub
         layout, types = self.layout, self.layout.link_type
         for name, where in self.kinds(b).items():
+            if name == "object":
+                continue  # no coverings of meshes or clouds: ambiguous, a network answers
             r, ga = row[where], a[where]
             if name == "link":
                 gb = b[where]

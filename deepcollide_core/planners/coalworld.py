@@ -17,7 +17,8 @@ import numpy as np
 import torch
 
 from deepcollide_core.errors import InvalidInput
-from deepcollide_core.geometry.links import ConvexPiece, link_geometries
+from deepcollide_core.geometry.coalshapes import convex_shape
+from deepcollide_core.geometry.links import link_geometries
 from deepcollide_core.geometry.obstacles import object_pieces
 from deepcollide_core.kinematics import SceneKinematics
 from deepcollide_core.planners.edges import DEFAULT_RESOLUTION, ExactEdges
@@ -40,15 +41,6 @@ def _transform(rotation: np.ndarray, position: tuple[float, float, float]) -> co
     return coal.Transform3s(rotation, np.asarray(position, dtype=np.float64))
 
 
-def _convex(piece: ConvexPiece) -> coal.Convex:
-    """A convex piece as Coal collides it: its hull, swept by PyBullet's collision margin."""
-    vertices = coal.StdVec_Vec3s()
-    vertices.extend(list(piece.outer.vertices))
-    shape = coal.Convex.convexHull(vertices, False, "Qt")
-    shape.setSweptSphereRadius(piece.margin)
-    return shape
-
-
 def _obstacle_objects(obstacle: Obstacle) -> list[coal.CollisionObject]:
     """An obstacle as placed Coal objects: a box or sphere, a mesh's convex pieces, a cloud's
     points (one sphere each, in the obstacles' AABB tree)."""
@@ -59,7 +51,9 @@ def _obstacle_objects(obstacle: Obstacle) -> list[coal.CollisionObject]:
         ]
     pose = _transform(rotation_from_quaternion(obstacle.orientation), obstacle.position)
     if isinstance(obstacle, MeshObstacle):
-        return [coal.CollisionObject(_convex(piece), pose) for piece in object_pieces(obstacle)]
+        return [
+            coal.CollisionObject(convex_shape(piece), pose) for piece in object_pieces(obstacle)
+        ]
     if isinstance(obstacle, BoxObstacle):
         return [coal.CollisionObject(coal.Box(*(2.0 * np.asarray(obstacle.half_extents))), pose)]
     return [coal.CollisionObject(coal.Sphere(obstacle.radius), pose)]
@@ -99,7 +93,7 @@ class CoalWorld:
         geometries = link_geometries(resolve_urdf(robot.urdf))
         for geometry in geometries:
             for piece in geometry.pieces:
-                shape = _convex(piece)
+                shape = convex_shape(piece)
                 if geometry.link < 0:  # the base link never moves
                     placed = coal.CollisionObject(shape, base)
                     self._static.append(placed)

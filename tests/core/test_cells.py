@@ -7,8 +7,14 @@ import torch
 from pydantic import ValidationError
 
 from deepcollide_core.cells import generate_cell
-from deepcollide_core.clouds import point_triangle_distance
+from deepcollide_core.clearance import ClearanceWorld
+from deepcollide_core.clouds import CloudDistances, point_triangle_distance
+from deepcollide_core.fastlinks import FastLinks
+from deepcollide_core.geometry.links import link_geometries
 from deepcollide_core.geometry.obstacles import placed_vertices
+from deepcollide_core.kinematics import SceneKinematics
+from deepcollide_core.linkpairs import PairLayout
+from deepcollide_core.models.links import LinksHead
 from deepcollide_core.pipeline import run_training
 from deepcollide_core.planners.coalworld import CoalWorld
 from deepcollide_core.predictor import Predictor
@@ -23,6 +29,7 @@ from deepcollide_core.scene import (
     Robot,
     Scene,
     SphereObstacle,
+    resolve_urdf,
 )
 from deepcollide_core.simulation import CollisionWorld
 from deepcollide_core.spec import TrainingRequest
@@ -115,11 +122,51 @@ def test_mesh_and_points_obstacles_are_checked_on_input() -> None:
         GenerateSpec(arrangement="cell", obstacles=MAX_CELL_FURNITURE + 1)
 
 
-def test_the_pair_kind_refuses_meshes_and_clouds_naming_the_kinds_that_take_them() -> None:
-    for scene in ({"generate": CELL.model_dump()}, generate_cell(CELL).model_dump()):
-        with pytest.raises(ValidationError, match="use model kind 'deepcollide'"):
-            TrainingRequest.model_validate({"scene": scene, "model": {"kind": "deepcollide-links"}})
-        TrainingRequest.model_validate({"scene": scene, "model": {"kind": "spheres"}})
+@pytest.mark.parametrize("arrangement", ["cell", "cell-points"])
+def test_pair_distances_label_meshes_and_clouds_as_the_contact_labeler_does(
+    arrangement: str,
+) -> None:
+    scene = generate_cell(CELL.model_copy(update={"arrangement": arrangement, "points": 1500}))
+    with CollisionWorld(scene) as contacts, ClearanceWorld(scene) as pairs:
+        q = _configurations(contacts, 300, seed=4)
+        truth, measured = contacts.label(q), pairs.label(q)
+    assert 0.05 < truth.collision.mean() < 0.95
+    np.testing.assert_array_equal(measured.collision, truth.collision)
+    np.testing.assert_allclose(measured.penetration, truth.penetration, atol=1e-5)
+    assert measured.clearances is not None
+    assert np.any((measured.clearances.b < 0) & (measured.clearances.distance > 0.01))
+
+
+def test_cloud_distances_are_the_nearest_point_of_every_hull() -> None:
+    rng = np.random.default_rng(2)
+    points = rng.uniform([0.2, -0.6, 0.1], [0.9, 0.6, 0.9], (300, 3))
+    cloud = PointsObstacle(points=points.tolist(), radius=0.015)
+    scene = Scene(robots=[Robot()], obstacles=[cloud])
+    kinematics = SceneKinematics.from_scene(scene)
+    layout = PairLayout(scene, kinematics)
+    distances = CloudDistances(scene)
+    q = rng.uniform(kinematics.lower.numpy(), kinematics.upper.numpy(), (12, kinematics.dof))
+    rot, pos = layout.with_bases(*kinematics.link_frames(torch.tensor(q)))
+    rot_np, pos_np = rot.numpy(), pos.numpy()
+    grid = np.meshgrid(np.arange(len(q)), np.arange(layout.num_links), indexing="ij")
+    row, link = grid[0].ravel(), grid[1].ravel()
+    found = distances.distances(rot_np, pos_np, (row, link, np.zeros_like(row)), 0.15)
+    brute = np.full(len(row), 0.15)
+    for k, (r, g) in enumerate(zip(row, link, strict=True)):
+        for piece in link_geometries(resolve_urdf(scene.robots[0].urdf))[g].pieces:
+            local = (points - pos_np[r, g]) @ rot_np[r, g]
+            plane = (local @ piece.outer.planes[:, :3].T + piece.outer.planes[:, 3]).max(axis=1)
+            gap = plane.copy()  # inside: the deepest plane; outside: every triangle
+            outside = np.flatnonzero((plane > 0) & (plane < 0.17))  # beyond: past the cap
+            triangles = piece.outer.triangles
+            every = point_triangle_distance(
+                np.repeat(local[outside], len(triangles), axis=0),
+                np.tile(triangles, (len(outside), 1, 1)),
+            )
+            gap[outside] = every.reshape(len(outside), len(triangles)).min(axis=1)
+            brute[k] = min(brute[k], (gap - cloud.radius - piece.margin).min())
+    assert (found < 0).any() and ((found > 0) & (found < 0.15)).any()
+    np.testing.assert_allclose(found, brute, atol=1e-6)
 
 
 @pytest.mark.parametrize("arrangement", ["cell", "cell-points"])
@@ -166,6 +213,40 @@ def test_the_configuration_space_kinds_learn_a_point_cloud_cell(
     answered = predictor.predict_proba(q) >= 0.5
     majority = max(truth.mean(), 1 - truth.mean())
     assert (answered == truth.astype(bool)).mean() > majority + 0.1  # learned, not guessed
+
+
+@pytest.mark.parametrize("arrangement", ["cell", "cell-points"])
+def test_the_pair_kind_learns_meshes_and_clouds_through_its_object_network(
+    tmp_path: object, arrangement: str
+) -> None:
+    spec = CELL.model_copy(update={"arrangement": arrangement, "points": 1000, "robots": 1})
+    request = TrainingRequest.model_validate(
+        {
+            "scene": {"generate": spec.model_dump()},
+            "dataset": {"train": 3000, "test": 300, "calibration": 1000},
+            "model": {"kind": "deepcollide-links", "params": {"epochs": 8, "hidden": 64}},
+        }
+    )
+    registry = Registry(tmp_path)  # type: ignore[arg-type]
+    model_id = run_training(request, registry)
+    manifest = registry.get_manifest(model_id)
+    assert manifest.training["history"]["nets"]["object"]["train_pairs"] > 1000
+    predictor = Predictor.load(registry, model_id)
+    assert predictor.scene is not None and predictor.operating_points
+    with CollisionWorld(predictor.scene) as world:
+        q = _configurations(world, 400, seed=5)
+        truth = world.label(q).collision.astype(bool)
+    answered = predictor.predict_proba(q) >= 0.5
+    majority = max(truth.mean(), 1 - truth.mean())
+    assert (answered == truth).mean() > majority + 0.05  # learned, not guessed
+    model = predictor.model
+    assert isinstance(model.head, LinksHead)
+    fast = FastLinks(model)  # the object network is not compiled: the torch pass serves
+    assert fast.compiled is None
+    rows = torch.from_numpy(q)
+    with torch.no_grad():
+        reference = model.head.clearance(model.features(rows).float())
+        torch.testing.assert_close(fast.clearance(rows.float()), reference, atol=1e-5, rtol=0)
 
 
 def test_a_cell_renders_with_its_cloud() -> None:

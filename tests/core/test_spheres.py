@@ -565,7 +565,7 @@ def _brute_force_terms(
         arms.append((centres, radii))
     terms = np.full((len(q), 3), np.inf)
     for r, (centres, radii) in enumerate(arms):
-        for obstacle in scene.primitive_obstacles("this reference"):
+        for obstacle in scene.obstacles:
             if isinstance(obstacle, BoxObstacle):
                 turn = rotation_from_quaternion(obstacle.orientation)
                 local = (centres - np.array(obstacle.position)) @ turn
@@ -574,6 +574,7 @@ def _brute_force_terms(
                     excess.max(axis=2), 0
                 )
             else:
+                assert isinstance(obstacle, SphereObstacle)
                 signed = (
                     np.linalg.norm(centres - np.array(obstacle.position), axis=2) - obstacle.radius
                 )

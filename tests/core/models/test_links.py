@@ -28,6 +28,7 @@ from deepcollide_core.models.links import (
     CLEARANCE_UNIT,
     LOGIT_METRES,
     PROVEN_OFFSET,
+    LinksConfig,
     LinksHead,
     canonical_box_frame,
     clearance_of_probability,
@@ -145,8 +146,16 @@ def test_trained_model_beats_the_majority_rule_and_reports_its_nets(
     assert evaluation.accuracy is not None and evaluation.majority_accuracy is not None
     assert evaluation.accuracy > evaluation.majority_accuracy + 0.03
     nets = manifest.training["history"]["nets"]
-    assert set(nets) == {"box", "sphere", "link"}
+    assert set(nets) == {"box", "sphere", "object", "link"}
+    assert nets.pop("object")["train_pairs"] == 0  # no mesh or cloud in this scene
     assert all(net["train_pairs"] > 0 for net in nets.values())
+    tensors, _ = registry.load_model(model_id)
+    assert not [name for name in tensors if ".object." in name]  # stored as before meshes
+    head = import_model(tensors, manifest.architecture).head
+    assert isinstance(head, LinksHead)
+    older = head.config.to_dict()  # a config stored before object obstacles existed
+    older["trained"] = {k: v for k, v in older["trained"].items() if k != "object"}
+    assert LinksConfig.from_dict(older).trained == {**older["trained"], "object": False}
 
 
 def test_export_import_round_trip_is_exact(trained: tuple[Registry, str]) -> None:

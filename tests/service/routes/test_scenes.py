@@ -137,7 +137,7 @@ def test_training_queue_cap_answers_429_with_retry_after(tiny_model: TinyModel) 
             assert published.json()["model_id"] == tiny_model.model_id
 
 
-def test_cells_are_accepted_for_the_kinds_that_take_them_and_422_for_the_pair_kind(
+def test_cells_are_accepted_by_the_learned_kinds_and_unsafe_mesh_paths_are_422(
     tmp_path: Path,
 ) -> None:
     cell = {"robots": 1, "obstacles": 2, "arrangement": "cell-points", "points": 500, "seed": 1}
@@ -153,9 +153,9 @@ def test_cells_are_accepted_for_the_kinds_that_take_them_and_422_for_the_pair_ki
         assert created.json()["scene_id"] == scene.scene_id
         (cloud,) = scene.obstacles
         assert cloud.shape == "points"
-        refused = client.post("/scenes", json={**request, "model": {"kind": "deepcollide-links"}})
-        assert refused.status_code == 422
-        assert "use model kind 'deepcollide'" in refused.text
+        pairs = client.post("/scenes", json={**request, "model": {"kind": "deepcollide-links"}})
+        assert pairs.status_code == 202, pairs.text  # the object network learns the cloud
+        assert pairs.json()["scene_id"] == scene.scene_id
         escaping = {
             "robots": [{"urdf": "kuka_iiwa/model.urdf"}],
             "obstacles": [{"shape": "mesh", "mesh": "../secrets.obj", "position": [1, 0, 0]}],
