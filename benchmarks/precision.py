@@ -30,6 +30,8 @@ to docs/figures/obstacle-scaling.png.
     python benchmarks/precision.py --models "deepcollide-links, default dataset"  # one row
     python benchmarks/precision.py --obstacles 10 25 60  # + ~3 min (17.7 min in all, 67d8656)
     python benchmarks/precision.py --urdf franka_panda/panda.urdf   # three Pandas instead
+    python benchmarks/precision.py --seeds 0 --arrangement cell     # 4 pieces of furniture
+    python benchmarks/precision.py --seeds 0 --arrangement cell-points   # their 4 096 points
     python benchmarks/precision.py --reuse               # the models already trained: re-measure
     python benchmarks/precision.py --hidden 128 --models "deepcollide-links, 30k labels" \
         "deepcollide-links, 30k labels, hidden 128"     # narrower pair networks
@@ -65,13 +67,14 @@ from deepcollide_core.models.links import with_term_margins
 from deepcollide_core.pipeline import PYBULLET_TIMING_ROWS, label_request, run_training
 from deepcollide_core.predictor import Predictor
 from deepcollide_core.registry import Registry
-from deepcollide_core.scene import DEFAULT_URDF
+from deepcollide_core.scene import CELL_ARRANGEMENTS, DEFAULT_URDF
 from deepcollide_core.simulation import CollisionWorld
 from deepcollide_core.spec import TrainingRequest
 from deepcollide_core.termmargins import calibration_parts
 
 FIGURES = Path(__file__).resolve().parents[1] / "docs" / "figures"
 SAFETY = 0.995
+CELL_FURNITURE = 4
 SAFETY_PATH = "at a safety level"
 TERM_TEST_ROWS = 100_000
 """Fresh uniform test-stream rows, after the test split's own, that every OR-term's TPR is also
@@ -79,11 +82,19 @@ measured on (the rare arm-pair terms have a few hundred positives there)."""
 
 
 def requests(
-    seed: int, obstacles: int = 25, hidden: tuple[int, ...] = (), urdf: str = DEFAULT_URDF
+    seed: int,
+    obstacles: int = 25,
+    hidden: tuple[int, ...] = (),
+    urdf: str = DEFAULT_URDF,
+    arrangement: str = "default",
 ) -> dict[str, TrainingRequest]:
     """The rows of the table for one scene; `hidden`: also the links rows with pair networks
-    of these widths (the default is 256); `urdf`: the arms (the paper's Kuka by default)."""
-    scene = {"generate": {"robots": 3, "obstacles": obstacles, "seed": seed, "urdf": urdf}}
+    of these widths (the default is 256); `urdf`: the arms (the paper's Kuka by default);
+    `arrangement`: the generator's (a work cell holds `CELL_FURNITURE` pieces)."""
+    if arrangement in CELL_ARRANGEMENTS:
+        obstacles = CELL_FURNITURE
+    generate = {"robots": 3, "obstacles": obstacles, "seed": seed, "urdf": urdf}
+    scene = {"generate": {**generate, "arrangement": arrangement}}
     paper = {"train": 30_000, "test": 5_000, "seed": seed}
     rows = {
         "deepcollide-links, 30k labels": TrainingRequest.model_validate(
@@ -363,13 +374,22 @@ def main(argv: list[str] | None = None) -> int:
         help="take a model of exactly the same request from the registry instead of training "
         "it again (to re-measure an earlier run's models on an idle machine)",
     )
+    parser.add_argument(
+        "--arrangement",
+        default="default",
+        choices=["default", *CELL_ARRANGEMENTS],
+        help="the generator's arrangement: a work cell's table goes to precision-<it>.md/.json",
+    )
     args = parser.parse_args(argv)
     registry = Registry(OUT / "registry")
     listed = registry.list_models() if args.reuse else []
     earlier = {m.request.model_dump_json(): m.model_id for m in listed}
     trained: dict[str, list[str]] = {}
     for seed in args.seeds:
-        for name, request in requests(seed, hidden=tuple(args.hidden), urdf=args.urdf).items():
+        offered = requests(
+            seed, hidden=tuple(args.hidden), urdf=args.urdf, arrangement=args.arrangement
+        )
+        for name, request in offered.items():
             if name not in args.models:
                 continue
             began = time.perf_counter()
@@ -406,7 +426,8 @@ def main(argv: list[str] | None = None) -> int:
         text += "\n\n" + scaled
     args.train, args.test = "30 000 / default", 5_000
     robot = "" if args.urdf == DEFAULT_URDF else f"-{Path(args.urdf).parent.name}"
-    report(f"precision{robot}", args, text, results)  # precision.json: what report.py renders
+    cell = "" if args.arrangement == "default" else f"-{args.arrangement}"
+    report(f"precision{robot}{cell}", args, text, results)  # precision.json: what report.py renders
     return 0
 
 
