@@ -1,10 +1,9 @@
 """The serving modules of `deepcollide-links`: the compiled CPU pass, and a torch path.
 
 On the CPU without gradients a call runs the compiled pass (linkskernel.py: kinematics,
-mid-phase and the box, sphere and link networks, float32), and edges are walked in it
-(linkedges.py). The torch path (`FastLinks.clearance`) serves GPUs, gradients, machines without
-numba and scenes whose links can meet a mesh or a cloud (the object network is not compiled);
-it is written for few, fat tensor operations:
+mid-phase and the four networks, float32), and edges are walked in it (linkedges.py). The
+torch path (`FastLinks.clearance`) serves GPUs, gradients and machines without numba; it is
+written for few, fat tensor operations:
 - link frames from `SceneKinematics.link_frames` (identical arms walked together), the bases
   joined by one concatenation and one gather;
 - one broadphase per obstacle kind against that kind's own bounds (no mask splitting later);
@@ -224,8 +223,7 @@ class FastLinks(nn.Module):
             if "object" in nets
             else None
         )
-        compiles = linkskernel.available() and not len(layout.object_pairs)
-        self.tables = kernel_tables(self) if compiles else None
+        self.tables = kernel_tables(self) if linkskernel.available() else None
         self.compiled = (
             None if self.tables is None else linkskernel.compiled(self.tables, kernel_nets(self))
         )
@@ -433,15 +431,22 @@ class FastLinks(nn.Module):
 
 
 def kernel_nets(fast: FastLinks) -> linkskernel.KernelNets:
-    """The three pair networks' float32 weights for the compiled edge walk."""
+    """The four pair networks' float32 weights for the compiled pass."""
     return linkskernel.KernelNets(
         box=fast.box.kernel_net(fast.trained["box"]),
         sphere=fast.sphere.kernel_net(fast.trained["sphere"]),
         link=fast.link.kernel_net(fast.trained["link"]),
+        object=(
+            linkskernel.unused_net(len(fast.layout.types))
+            if fast.object is None
+            else fast.object.kernel_net(fast.trained["object"])
+        ),
     )
 
 
-def _flat_pairs(box: np.ndarray, sphere: np.ndarray, link: np.ndarray, links: int) -> np.ndarray:
+def _flat_pairs(
+    box: np.ndarray, sphere: np.ndarray, link: np.ndarray, objects: np.ndarray, links: int
+) -> np.ndarray:
     """(P, 4): kind, index in its kind, global link, other end (a link, or links + obstacle)."""
     rows = [
         np.column_stack([np.full(len(pairs), kind), np.arange(len(pairs)), pairs[:, 0], other])
@@ -449,6 +454,7 @@ def _flat_pairs(box: np.ndarray, sphere: np.ndarray, link: np.ndarray, links: in
             (0, box, box[:, 1] + links),
             (1, sphere, sphere[:, 1] + links),
             (2, link, link[:, 1]),
+            (3, objects, objects[:, 1] + links),
         )
     ]
     return np.ascontiguousarray(np.concatenate(rows).astype(np.int64).reshape(-1, 4))
@@ -497,23 +503,37 @@ def kernel_tables(fast: FastLinks) -> linkskernel.KernelTables:
         sphere_reach2=f64(layout.sphere_reach) ** 2,
         link_pairs=i64(layout.link_pairs),
         link_reach2=f64(layout.link_reach) ** 2,
+        object_pairs=i64(layout.object_pairs),
+        object_reach2=f64(layout.object_reach) ** 2,
         flat_pairs=_flat_pairs(
             i64(layout.box_pairs),
             i64(layout.sphere_pairs),
             i64(layout.link_pairs),
+            i64(layout.object_pairs),
             layout.num_links,
         ),
         flat_reach2=np.concatenate(
-            [f64(r) ** 2 for r in (layout.box_reach, layout.sphere_reach, layout.link_reach)]
+            [
+                f64(r) ** 2
+                for r in (
+                    layout.box_reach,
+                    layout.sphere_reach,
+                    layout.link_reach,
+                    layout.object_reach,
+                )
+            ]
         ),
         box_margin=f64(fast.env_margin[layout.box_pairs[:, 0]]),
         sphere_margin=f64(fast.env_margin[layout.sphere_pairs[:, 0]]),
         link_margin=f64(fast.pair_margin[layout.link_pairs[:, 0], layout.link_pairs[:, 1]]),
+        object_margin=f64(fast.env_margin[layout.object_pairs[:, 0]]),
         obstacle_position=f64(layout.obstacle_position),
         obstacle_rotation=f64(layout.obstacle_rotation),
         obstacle_half=f64(layout.obstacle_half_extents),
         obstacle_radius=f64(layout.obstacle_radius),
         obstacle_cube=layout.obstacle_is_cube.cpu().numpy().astype(np.bool_),
+        obstacle_shape=i64(layout.obstacle_shape),
+        shapes=len(layout.object_shapes),
         outer_centres=f64(bounds.outer_centres) if bounds else empty[0],
         outer_radii=f64(bounds.outer_radii) if bounds else empty[1],
         inner_centres=f64(bounds.inner_centres) if bounds else empty[0],

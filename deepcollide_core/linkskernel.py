@@ -45,6 +45,7 @@ __all__ = [
     "compiled",
     "input_width",
     "probabilities",
+    "unused_net",
 ]
 
 
@@ -71,17 +72,22 @@ class KernelTables(NamedTuple):
     sphere_reach2: np.ndarray
     link_pairs: np.ndarray  # (Pl, 2) int64: (global link, global link)
     link_reach2: np.ndarray
-    flat_pairs: np.ndarray  # (P, 4) int64, every pair above: kind (0 box, 1 sphere, 2 link),
-    # index in its kind, global link, and the other end in [links (G); obstacles (O)]
+    object_pairs: np.ndarray  # (Po, 2) int64: (global link, obstacle): meshes and clouds
+    object_reach2: np.ndarray
+    flat_pairs: np.ndarray  # (P, 4) int64, every pair above: kind (0 box, 1 sphere, 2 link,
+    # 3 object), index in its kind, global link, the other end in [links (G); obstacles (O)]
     flat_reach2: np.ndarray  # (P,)
     box_margin: np.ndarray  # (Pb,) the pair's term margin (metres), subtracted from its answer
     sphere_margin: np.ndarray
     link_margin: np.ndarray
+    object_margin: np.ndarray
     obstacle_position: np.ndarray  # (O, 3)
     obstacle_rotation: np.ndarray  # (O, 3, 3) obstacle → world
     obstacle_half: np.ndarray  # (O, 3)
-    obstacle_radius: np.ndarray  # (O,)
+    obstacle_radius: np.ndarray  # (O,) a sphere's radius, an object's bounding radius
     obstacle_cube: np.ndarray  # (O,) bool
+    obstacle_shape: np.ndarray  # (O,) int64: an object's shape (its one-hot input), −1 else
+    shapes: int  # object shapes in the scene
     outer_centres: np.ndarray  # (T, K, 3)
     outer_radii: np.ndarray  # (T, K)
     inner_centres: np.ndarray
@@ -111,6 +117,23 @@ class KernelNets(NamedTuple):
     box: KernelNet
     sphere: KernelNet
     link: KernelNet
+    object: KernelNet
+
+
+def unused_net(types: int) -> KernelNet:
+    """The network of a kind the scene has no pairs of (the object network without a mesh or
+    a cloud): never asked, it would answer 0 m."""
+    f32 = np.float32
+    return KernelNet(
+        first=np.zeros((1, 1), f32),
+        type_rows=np.zeros((types, 1), f32),
+        type_rows_b=np.zeros((0, 1), f32),
+        hidden=np.zeros((0, 1, 1), f32),
+        hidden_bias=np.zeros((0, 1), f32),
+        out=np.zeros(1, f32),
+        out_bias=0.0,
+        trained=False,
+    )
 
 
 def _jit(function: Any) -> Any:
@@ -332,6 +355,28 @@ def _sphere_input(
 
 
 @_jit
+def _object_input(
+    frame: np.ndarray,
+    keypoints: np.ndarray,
+    rot: np.ndarray,
+    pos: np.ndarray,
+    shape: int,
+    shapes: int,
+    frequencies: np.ndarray,
+    row: np.ndarray,
+) -> None:
+    """One link–object pair's network input into `row`: the link's keypoints (P, 3) in the
+    object's frame, Fourier-encoded, then the object's one-hot shape."""
+    points = keypoints.shape[0]
+    local = np.empty((points, 3))
+    for k in range(points):
+        local[k] = _untransform(rot, pos, _transform(frame, keypoints[k]))
+    at = _fourier(local.ravel(), frequencies, row, 0)
+    row[at : at + shapes] = 0.0
+    row[at + shape] = 1.0
+
+
+@_jit
 def _link_input(
     fa: np.ndarray,
     fb: np.ndarray,
@@ -352,16 +397,19 @@ def _link_input(
     _fourier(values, frequencies, row, 0)
 
 
-def input_width(points: int, frequencies: int, kind: int) -> int:
-    """Columns of a network's input row (kind 0 box, 1 sphere, 2 link), before the one-hot
-    link types (which serving folds into a gathered first-layer bias)."""
-    geometry = (3 * points, 3, 6 * points)[kind]
-    return geometry * (1 + 2 * frequencies) + (3, 1, 0)[kind]
+def input_width(points: int, frequencies: int, kind: int, shapes: int) -> int:
+    """Columns of a network's input row (kind 0 box, 1 sphere, 2 link, 3 object among
+    `shapes`), before the one-hot link types (which serving folds into a gathered first-layer
+    bias)."""
+    geometry = (3 * points, 3, 6 * points, 3 * points)[kind]
+    return geometry * (1 + 2 * frequencies) + (3, 1, 0, shapes)[kind]
 
 
 _input_width = _jit(input_width)
 
 
+KINDS = 4
+"""Kinds of pair, each with its network: box, sphere, link, object (a mesh or a cloud)."""
 CHUNK_ROWS = 64
 """Configurations one compiled step takes: their ambiguous pairs share each network's pass."""
 NET_ROWS = 64
@@ -429,12 +477,12 @@ class _Workspace(NamedTuple):
     pair_index: np.ndarray  # (P,)
     pair_ub: np.ndarray  # (P,)
     row: np.ndarray  # (W,) float64: one input row as built
-    x: np.ndarray  # (3, NET_ROWS, W) float32: the pending rows of each network
-    type_a: np.ndarray  # (3, NET_ROWS)
-    type_b: np.ndarray  # (3, NET_ROWS)
-    owner: np.ndarray  # (3, NET_ROWS): the configuration (in the chunk) of each pending row
-    margin: np.ndarray  # (3, NET_ROWS): its term margin
-    pending: np.ndarray  # (3,) rows pending per network
+    x: np.ndarray  # (KINDS, NET_ROWS, W) float32: the pending rows of each network
+    type_a: np.ndarray  # (KINDS, NET_ROWS)
+    type_b: np.ndarray  # (KINDS, NET_ROWS)
+    owner: np.ndarray  # (KINDS, NET_ROWS): the configuration (in the chunk) of each pending row
+    margin: np.ndarray  # (KINDS, NET_ROWS): its term margin
+    pending: np.ndarray  # (KINDS,) rows pending per network
     h1: np.ndarray  # (NET_ROWS, H) float32
     h2: np.ndarray
     values: np.ndarray  # (NET_ROWS,) float32
@@ -445,11 +493,17 @@ def _workspace(t: KernelTables, nets: KernelNets) -> _Workspace:
     links = t.link_type.shape[0]
     pairs = t.flat_pairs.shape[0]
     widest = max(
-        _input_width(t.keypoints.shape[1], t.frequencies.shape[0], 0),
-        _input_width(t.keypoints.shape[1], t.sphere_frequencies.shape[0], 1),
-        _input_width(t.keypoints.shape[1], t.frequencies.shape[0], 2),
+        _input_width(t.keypoints.shape[1], t.frequencies.shape[0], 0, t.shapes),
+        _input_width(t.keypoints.shape[1], t.sphere_frequencies.shape[0], 1, t.shapes),
+        _input_width(t.keypoints.shape[1], t.frequencies.shape[0], 2, t.shapes),
+        _input_width(t.keypoints.shape[1], t.frequencies.shape[0], 3, t.shapes),
     )
-    hidden = max(nets.box.first.shape[1], nets.sphere.first.shape[1], nets.link.first.shape[1])
+    hidden = max(
+        nets.box.first.shape[1],
+        nets.sphere.first.shape[1],
+        nets.link.first.shape[1],
+        nets.object.first.shape[1],
+    )
     return _Workspace(
         np.zeros((links, 4, 4)),
         np.zeros((t.parent.shape[0], 4, 4)),
@@ -460,12 +514,12 @@ def _workspace(t: KernelTables, nets: KernelNets) -> _Workspace:
         np.empty(pairs, dtype=np.int64),
         np.empty(pairs),
         np.empty(widest),
-        np.empty((3, NET_ROWS, widest), dtype=np.float32),
-        np.empty((3, NET_ROWS), dtype=np.int64),
-        np.empty((3, NET_ROWS), dtype=np.int64),
-        np.empty((3, NET_ROWS), dtype=np.int64),
-        np.empty((3, NET_ROWS)),
-        np.zeros(3, dtype=np.int64),
+        np.empty((KINDS, NET_ROWS, widest), dtype=np.float32),
+        np.empty((KINDS, NET_ROWS), dtype=np.int64),
+        np.empty((KINDS, NET_ROWS), dtype=np.int64),
+        np.empty((KINDS, NET_ROWS), dtype=np.int64),
+        np.empty((KINDS, NET_ROWS)),
+        np.zeros(KINDS, dtype=np.int64),
         np.empty((NET_ROWS, hidden), dtype=np.float32),
         np.empty((NET_ROWS, hidden), dtype=np.float32),
         np.empty(NET_ROWS, dtype=np.float32),
@@ -479,7 +533,15 @@ def _flush(nets: KernelNets, kind: int, w: _Workspace, lowest: np.ndarray) -> No
     m = w.pending[kind]
     if m == 0:
         return
-    net = nets.box if kind == 0 else nets.sphere if kind == 1 else nets.link
+    net = (
+        nets.box
+        if kind == 0
+        else nets.sphere
+        if kind == 1
+        else nets.link
+        if kind == 2
+        else nets.object
+    )
     width = net.first.shape[0]
     _net_rows(net, w.x[kind, :, :width], w.type_a[kind], w.type_b[kind], m, w.h1, w.h2, w.values)
     for r in range(m):
@@ -507,7 +569,7 @@ def _queue(
     if kind == 0:
         g, o = t.box_pairs[p, 0], t.box_pairs[p, 1]
         type_a, margin = types[g], t.box_margin[p]
-        width = _input_width(t.keypoints.shape[1], t.frequencies.shape[0], 0)
+        width = _input_width(t.keypoints.shape[1], t.frequencies.shape[0], 0, t.shapes)
         _box_input(
             frames[g],
             t.keypoints[type_a],
@@ -521,16 +583,30 @@ def _queue(
     elif kind == 1:
         g, o = t.sphere_pairs[p, 0], t.sphere_pairs[p, 1]
         type_a, margin = types[g], t.sphere_margin[p]
-        width = _input_width(t.keypoints.shape[1], t.sphere_frequencies.shape[0], 1)
+        width = _input_width(t.keypoints.shape[1], t.sphere_frequencies.shape[0], 1, t.shapes)
         _sphere_input(
             frames[g], t.obstacle_position[o], t.obstacle_radius[o], t.sphere_frequencies, row
+        )
+    elif kind == 3:
+        g, o = t.object_pairs[p, 0], t.object_pairs[p, 1]
+        type_a, margin = types[g], t.object_margin[p]
+        width = _input_width(t.keypoints.shape[1], t.frequencies.shape[0], 3, t.shapes)
+        _object_input(
+            frames[g],
+            t.keypoints[type_a],
+            t.obstacle_rotation[o],
+            t.obstacle_position[o],
+            t.obstacle_shape[o],
+            t.shapes,
+            t.frequencies,
+            row,
         )
     else:
         a, b = t.link_pairs[p, 0], t.link_pairs[p, 1]
         if types[a] > types[b]:  # the lower link type first, as the network was trained
             a, b = b, a
         type_a, type_b, margin = types[a], types[b], t.link_margin[p]
-        width = _input_width(t.keypoints.shape[1], t.frequencies.shape[0], 2)
+        width = _input_width(t.keypoints.shape[1], t.frequencies.shape[0], 2, t.shapes)
         _link_input(
             frames[a], frames[b], t.keypoints[type_a], t.keypoints[type_b], t.frequencies, row
         )
@@ -540,6 +616,16 @@ def _queue(
     w.type_a[kind, r], w.type_b[kind, r] = type_a, type_b
     w.owner[kind, r], w.margin[kind, r] = owner, margin
     w.pending[kind] = r + 1
+
+
+@_jit
+def _pair_margin(t: KernelTables, kind: int, p: int) -> float:
+    """The term margin of pair p of its kind."""
+    if kind == 0:
+        return t.box_margin[p]
+    if kind == 1:
+        return t.sphere_margin[p]
+    return t.link_margin[p] if kind == 2 else t.object_margin[p]
 
 
 @_jit
@@ -595,7 +681,7 @@ def _settle(
         if gap2 >= t.flat_reach2[r]:
             continue
         kind, p = t.flat_pairs[r, 0], t.flat_pairs[r, 1]
-        margin = t.box_margin if kind == 0 else t.sphere_margin if kind == 1 else t.link_margin
+        margin = _pair_margin(t, kind, p)
         g, other = first, second if kind == 2 else second - links
         ub = np.inf
         if t.has_bounds:
@@ -606,33 +692,41 @@ def _settle(
                     centres[g], t.obstacle_rotation[other], centres[second], t.obstacle_half[other]
                 )
             else:
-                near = math.sqrt(gap2) - (t.obstacle_radius[other] if kind == 1 else 0.0)
+                near = math.sqrt(gap2) - (t.obstacle_radius[other] if kind != 2 else 0.0)
             near -= t.outer_reach[g] + (t.outer_reach[other] if kind == 2 else 0.0)
-            if near - margin[p] > relevant:
+            if near - margin > relevant:
                 continue
-            type_b = types[other] if kind == 2 else 0
-            frame_b = frames[other] if kind == 2 else frames[g]
-            lb, ub = _bounds(
-                frames[g], types[g], frame_b, type_b, other, kind, coverings, obstacles, w.spheres
-            )
-            value = np.inf
-            if lb > 0.0:  # proved free: above every cut (models.links.settled_values)
-                value = lb + proven_offset - margin[p]
-            elif ub < 0.0:
-                value = ub - proven_offset - margin[p]
-                proven = True
-            if value < np.inf:
-                lowest[owner] = min(lowest[owner], value)
-                if value <= stop:
-                    return True
-                continue
+            if kind != 3:  # no coverings settle an object pair: its network answers
+                type_b = types[other] if kind == 2 else 0
+                frame_b = frames[other] if kind == 2 else frames[g]
+                lb, ub = _bounds(
+                    frames[g],
+                    types[g],
+                    frame_b,
+                    type_b,
+                    other,
+                    kind,
+                    coverings,
+                    obstacles,
+                    w.spheres,
+                )
+                value = np.inf
+                if lb > 0.0:  # proved free: above every cut (models.links.settled_values)
+                    value = lb + proven_offset - margin
+                elif ub < 0.0:
+                    value = ub - proven_offset - margin
+                    proven = True
+                if value < np.inf:
+                    lowest[owner] = min(lowest[owner], value)
+                    if value <= stop:
+                        return True
+                    continue
         w.pair_kind[count], w.pair_index[count], w.pair_ub[count] = kind, p, ub
         count += 1
     for r in range(count):
         kind, p = w.pair_kind[r], w.pair_index[r]
         if proven:  # a configuration proved colliding asks no network: its pairs answer ub
-            margin = t.box_margin if kind == 0 else t.sphere_margin if kind == 1 else t.link_margin
-            lowest[owner] = min(lowest[owner], w.pair_ub[r] - margin[p])
+            lowest[owner] = min(lowest[owner], w.pair_ub[r] - _pair_margin(t, kind, p))
         else:
             _queue(t, nets, w, kind, p, owner, lowest)
     return lowest[owner] <= stop
@@ -659,7 +753,7 @@ def _chunk(
         if _settle(t, nets, w, q[i], i, lowest, stop, relevant, proven_offset):
             w.pending[:] = 0
             return i
-    for kind in range(3):
+    for kind in range(KINDS):
         _flush(nets, kind, w, lowest)
     return -1
 

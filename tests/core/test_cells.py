@@ -6,15 +6,16 @@ import pytest
 import torch
 from pydantic import ValidationError
 
+from deepcollide_core import linkskernel
 from deepcollide_core.cells import generate_cell
-from deepcollide_core.clearance import ClearanceWorld
+from deepcollide_core.clearance import MAX_DISTANCE, ClearanceWorld
 from deepcollide_core.clouds import CloudDistances, point_triangle_distance
 from deepcollide_core.fastlinks import FastLinks
 from deepcollide_core.geometry.links import link_geometries
 from deepcollide_core.geometry.obstacles import placed_vertices
 from deepcollide_core.kinematics import SceneKinematics
 from deepcollide_core.linkpairs import PairLayout
-from deepcollide_core.models.links import LinksHead
+from deepcollide_core.models.links import PROVEN_OFFSET, LinksHead
 from deepcollide_core.pipeline import run_training
 from deepcollide_core.planners.coalworld import CoalWorld
 from deepcollide_core.predictor import Predictor
@@ -31,6 +32,7 @@ from deepcollide_core.scene import (
     SphereObstacle,
     resolve_urdf,
 )
+from deepcollide_core.segments import MAX_SEGMENT_POINTS, interpolate, summarise
 from deepcollide_core.simulation import CollisionWorld
 from deepcollide_core.spec import TrainingRequest
 from deepcollide_core.spheres import SphereChecker
@@ -241,12 +243,19 @@ def test_the_pair_kind_learns_meshes_and_clouds_through_its_object_network(
     assert (answered == truth).mean() > majority + 0.05  # learned, not guessed
     model = predictor.model
     assert isinstance(model.head, LinksHead)
-    fast = FastLinks(model)  # the object network is not compiled: the torch pass serves
-    assert fast.compiled is None
+    fast = FastLinks(model)
+    assert fast.compiled is not None  # the object network is compiled with the others
     rows = torch.from_numpy(q)
     with torch.no_grad():
         reference = model.head.clearance(model.features(rows).float())
         torch.testing.assert_close(fast.clearance(rows.float()), reference, atol=1e-5, rtol=0)
+    compiled = linkskernel.clearances(fast.compiled, q, MAX_DISTANCE, PROVEN_OFFSET)
+    np.testing.assert_allclose(compiled, reference.double().numpy(), atol=1e-5)
+    edges = np.stack([q[:20], q[20:40]], axis=1)  # the edge walk answers as its points do
+    walked = predictor.check_segments(edges, 0.1, threshold=0.5)
+    points = interpolate(edges, 0.1, MAX_SEGMENT_POINTS)
+    free, _ = summarise(points, predictor.predict_proba(points.q) >= 0.5)
+    np.testing.assert_array_equal(walked.free, free)
 
 
 def test_a_cell_renders_with_its_cloud() -> None:
