@@ -75,7 +75,7 @@ from deepcollide_core.planners import (
 )
 from deepcollide_core.predictor import Predictor
 from deepcollide_core.registry import Registry
-from deepcollide_core.scene import GenerateSpec, generate_scene
+from deepcollide_core.scene import CELL_ARRANGEMENTS
 from deepcollide_core.simulation import CollisionWorld
 from deepcollide_core.spec import TrainingRequest
 
@@ -129,14 +129,14 @@ class Timed(EdgeChecker):
         return self.inner.is_free(q)
 
 
-def model_requests(seed: int, quick: bool) -> dict[str, TrainingRequest]:
-    """The default model and the spheres checker of a seed: precision.py's rows, or with
-    `quick` small ones (3k labels; the spheres kind at the quick fit) that train in about a
-    minute."""
+def model_requests(seed: int, quick: bool, arrangement: str) -> dict[str, TrainingRequest]:
+    """The default model and the spheres checker of a seed's scene (the generator's
+    `arrangement`): precision.py's rows, or with `quick` small ones (3k labels; the spheres
+    kind at the quick fit) that train in about a minute."""
+    rows = precision_requests(seed, arrangement=arrangement)
     if not quick:
-        rows = precision_requests(seed)
         return {name: rows[row] for name, row in MODELS.items()}
-    scene = {"generate": {"robots": 3, "obstacles": 25, "seed": seed}}
+    scene = rows[MODELS["links"]].scene.model_dump(mode="json")
     small = {"train": 3_000, "test": 1_000, "seed": seed}
     spheres = {"kind": "spheres", "params": {"fit": "quick"}}
     return {
@@ -253,10 +253,12 @@ def run_seed(seed: int, args: argparse.Namespace) -> list[dict[str, Any]]:
     """Every oracle on this seed's queries; the raw records."""
     print(f"seed {seed}:", flush=True)
     registry = Registry(args.registry)
-    models = {name: trained(registry, r) for name, r in model_requests(seed, args.quick).items()}
+    requests = model_requests(seed, args.quick, args.arrangement)
+    models = {name: trained(registry, r) for name, r in requests.items()}
     links = models["links"]
     links.exact_labels((links.lower + links.upper)[None] / 2)  # opens verify's world
-    scene = generate_scene(GenerateSpec(robots=3, obstacles=25, seed=seed))
+    scene = links.scene
+    assert scene is not None  # a generated scene: the model keeps it
     rule = label_options(links.manifest.request)  # the contacts that count for the model
     records: list[dict[str, Any]] = []
     with CollisionWorld(scene, rule) as world:
@@ -359,6 +361,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--registry", type=Path, default=OUT / "registry")
     parser.add_argument("--quick", action="store_true", help="seed 0, 4 queries, 2 s, small models")
     parser.add_argument(
+        "--arrangement",
+        default="default",
+        choices=["default", *CELL_ARRANGEMENTS],
+        help="the generator's arrangement (a work cell: precision.py's four pieces of furniture)",
+    )
+    parser.add_argument(
         "--threads",
         type=int,
         default=1,
@@ -388,15 +396,17 @@ def main(argv: list[str] | None = None) -> int:
         f"{STEP} rad; RRTConnect's path simplified within the budget), edges checked every "
         f"{EDGE_RESOLUTION} rad, paths re-checked every {RECHECK_RESOLUTION} rad"
         + (" (--quick: small models)" if args.quick else "")
+        + ("" if args.arrangement == "default" else f", arrangement {args.arrangement}")
     )
     print(f"{setting}\n{machine}", flush=True)
     records = [r for seed in args.seeds for r in run_seed(seed, args)]
     text = table(records, args.seeds, args.planners)
     print(f"\n{text}")
     OUT.mkdir(exist_ok=True)
-    (OUT / "planning.md").write_text(f"{setting}; {machine}\n\n{text}\n")
+    name = "planning" if args.arrangement == "default" else f"planning-{args.arrangement}"
+    (OUT / f"{name}.md").write_text(f"{setting}; {machine}\n\n{text}\n")
     payload = {"args": {k: str(v) for k, v in vars(args).items()}, "machine": machine}
-    (OUT / "planning.json").write_text(json.dumps({**payload, "records": records}, indent=2))
+    (OUT / f"{name}.json").write_text(json.dumps({**payload, "records": records}, indent=2))
     return 0
 
 
