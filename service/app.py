@@ -65,7 +65,7 @@ def _warm_up(state: ServiceState) -> None:
     try:
         device = resolve_device(state.settings.device)
         newest = state.registry.list_models()[-state.settings.warm_models :]
-        for manifest in newest if state.settings.warm_models else []:
+        for manifest in newest:
             try:
                 state.cache.get(manifest.model_id, device)
             except DeepCollideError as exc:
@@ -125,7 +125,10 @@ def create_app(
             ),
         )
         app.state.service = state
-        threading.Thread(target=_warm_up, args=(state,), name="warm-up", daemon=True).start()
+        if settings.warm_models:
+            threading.Thread(target=_warm_up, args=(state,), name="warm-up", daemon=True).start()
+        else:  # nothing to warm: ready at once, not after a thread has listed the registry
+            state.warm.set()
         try:
             yield
         finally:

@@ -183,15 +183,22 @@ def test_a_dead_worker_job_is_requeued_then_failed_never_stuck(
 
 
 def test_a_job_past_its_timeout_fails_with_job_timeout(redis: Redis, tmp_path: Path) -> None:
-    harness = Harness(redis, tmp_path, JobPolicy(timeout_s=2, retries=0))
-    job_id = harness.backend.submit(tiny_request(seed=44, train=20_000))
+    """The timeout is long enough for the job's imports on a loaded machine (a timeout that
+    fires inside an extension's import surfaces as that import's ImportError instead) and far
+    shorter than the job (labels for 20 000 rows, then 1 000 epochs)."""
+    timeout = 10
+    harness = Harness(redis, tmp_path, JobPolicy(timeout_s=timeout, retries=0))
+    request = long_training_request()
+    job_id = harness.backend.submit(
+        request.model_copy(update={"dataset": tiny_request(seed=44, train=20_000).dataset})
+    )
     with harness.worker():
-        wait_for(lambda: harness.status(job_id) == JobStatus.FAILED, 60.0, "timed-out job failed")
+        wait_for(lambda: harness.status(job_id) == JobStatus.FAILED, 90.0, "timed-out job failed")
     job = Job.fetch(job_id, connection=redis)
     assert job.started_at is not None and job.ended_at is not None
     ran_s = (job.ended_at - job.started_at).total_seconds()
-    print(f"job_timeout=2 s: FAILED after {ran_s:.2f} s of running")
-    assert ran_s >= 2.0  # not before its timeout; the error below says the timeout ended it
+    print(f"job_timeout={timeout} s: FAILED after {ran_s:.2f} s of running")
+    assert ran_s >= timeout  # not before its timeout; the error below says the timeout ended it
     info = harness.info(job_id)
     assert info.error is not None and "JobTimeoutException" in info.error
 
