@@ -323,22 +323,23 @@ def _canonical(points: np.ndarray, cube: bool) -> np.ndarray:
 
 
 @_jit
-def _box_input(
-    frame: np.ndarray,
-    keypoints: np.ndarray,
-    rot: np.ndarray,
-    pos: np.ndarray,
-    half: np.ndarray,
-    cube: bool,
-    frequencies: np.ndarray,
-    row: np.ndarray,
-) -> None:
-    """One link–box pair's network input into `row`: the link's keypoints (P, 3) in the box's
-    canonical frame, Fourier-encoded, then the half extents."""
-    points = keypoints.shape[0]
-    local = np.empty((points, 3))
-    for k in range(points):
+def _keypoints_in(
+    frame: np.ndarray, keypoints: np.ndarray, rot: np.ndarray, pos: np.ndarray
+) -> np.ndarray:
+    """A link's keypoints (P, 3), placed by its world transform `frame`, in the frame of an
+    obstacle (rot (3, 3) obstacle → world, pos (3,))."""
+    local = np.empty((keypoints.shape[0], 3))
+    for k in range(keypoints.shape[0]):
         local[k] = _untransform(rot, pos, _transform(frame, keypoints[k]))
+    return local
+
+
+@_jit
+def _box_input(
+    local: np.ndarray, half: np.ndarray, cube: bool, frequencies: np.ndarray, row: np.ndarray
+) -> None:
+    """One link–box pair's network input into `row`: the link's keypoints in the box's frame
+    (`_keypoints_in`) turned into its canonical frame, Fourier-encoded, then the half extents."""
     at = _fourier(_canonical(local, cube).ravel(), frequencies, row, 0)
     row[at : at + 3] = half
 
@@ -356,21 +357,10 @@ def _sphere_input(
 
 @_jit
 def _object_input(
-    frame: np.ndarray,
-    keypoints: np.ndarray,
-    rot: np.ndarray,
-    pos: np.ndarray,
-    shape: int,
-    shapes: int,
-    frequencies: np.ndarray,
-    row: np.ndarray,
+    local: np.ndarray, shape: int, shapes: int, frequencies: np.ndarray, row: np.ndarray
 ) -> None:
-    """One link–object pair's network input into `row`: the link's keypoints (P, 3) in the
-    object's frame, Fourier-encoded, then the object's one-hot shape."""
-    points = keypoints.shape[0]
-    local = np.empty((points, 3))
-    for k in range(points):
-        local[k] = _untransform(rot, pos, _transform(frame, keypoints[k]))
+    """One link–object pair's network input into `row`: the link's keypoints in the object's
+    frame (`_keypoints_in`), Fourier-encoded, then the object's one-hot shape."""
     at = _fourier(local.ravel(), frequencies, row, 0)
     row[at : at + shapes] = 0.0
     row[at + shape] = 1.0
@@ -566,40 +556,23 @@ def _queue(
         _flush(nets, kind, w, lowest)
     frames, types, row = w.frames, t.link_type, w.row
     type_b = -1
-    if kind == 0:
-        g, o = t.box_pairs[p, 0], t.box_pairs[p, 1]
-        type_a, margin = types[g], t.box_margin[p]
-        width = _input_width(t.keypoints.shape[1], t.frequencies.shape[0], 0, t.shapes)
-        _box_input(
-            frames[g],
-            t.keypoints[type_a],
-            t.obstacle_rotation[o],
-            t.obstacle_position[o],
-            t.obstacle_half[o],
-            t.obstacle_cube[o],
-            t.frequencies,
-            row,
-        )
+    if kind == 0 or kind == 3:  # the link's keypoints in a box's or an object's frame
+        pairs = t.box_pairs if kind == 0 else t.object_pairs
+        g, o = pairs[p, 0], pairs[p, 1]
+        type_a, margin = types[g], _pair_margin(t, kind, p)
+        width = _input_width(t.keypoints.shape[1], t.frequencies.shape[0], kind, t.shapes)
+        rot, pos = t.obstacle_rotation[o], t.obstacle_position[o]
+        local = _keypoints_in(frames[g], t.keypoints[type_a], rot, pos)
+        if kind == 0:
+            _box_input(local, t.obstacle_half[o], t.obstacle_cube[o], t.frequencies, row)
+        else:
+            _object_input(local, t.obstacle_shape[o], t.shapes, t.frequencies, row)
     elif kind == 1:
         g, o = t.sphere_pairs[p, 0], t.sphere_pairs[p, 1]
         type_a, margin = types[g], t.sphere_margin[p]
         width = _input_width(t.keypoints.shape[1], t.sphere_frequencies.shape[0], 1, t.shapes)
         _sphere_input(
             frames[g], t.obstacle_position[o], t.obstacle_radius[o], t.sphere_frequencies, row
-        )
-    elif kind == 3:
-        g, o = t.object_pairs[p, 0], t.object_pairs[p, 1]
-        type_a, margin = types[g], t.object_margin[p]
-        width = _input_width(t.keypoints.shape[1], t.frequencies.shape[0], 3, t.shapes)
-        _object_input(
-            frames[g],
-            t.keypoints[type_a],
-            t.obstacle_rotation[o],
-            t.obstacle_position[o],
-            t.obstacle_shape[o],
-            t.shapes,
-            t.frequencies,
-            row,
         )
     else:
         a, b = t.link_pairs[p, 0], t.link_pairs[p, 1]
