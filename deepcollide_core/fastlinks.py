@@ -30,7 +30,7 @@ from torch import nn
 
 from deepcollide_core import linkedges, linkskernel
 from deepcollide_core.clearance import MAX_DISTANCE
-from deepcollide_core.linkpairs import Candidates
+from deepcollide_core.linkpairs import Candidates, PairLayout
 from deepcollide_core.models import CollisionModel
 from deepcollide_core.models.links import (
     CLEARANCE_UNIT,
@@ -444,17 +444,21 @@ def kernel_nets(fast: FastLinks) -> linkskernel.KernelNets:
     )
 
 
-def _flat_pairs(
-    box: np.ndarray, sphere: np.ndarray, link: np.ndarray, objects: np.ndarray, links: int
-) -> np.ndarray:
-    """(P, 4): kind, index in its kind, global link, other end (a link, or links + obstacle)."""
+def _flat_pairs(layout: PairLayout) -> np.ndarray:
+    """(P, 4): kind, index in its kind, global link, other end (a link, links + obstacle, or
+    links + obstacles + part: an object pair once per part)."""
+    box, sphere, link, parts = (
+        t.cpu().numpy()
+        for t in (layout.box_pairs, layout.sphere_pairs, layout.link_pairs, layout.part_pairs)
+    )
+    links, obstacles = layout.num_links, layout.num_obstacles
     rows = [
-        np.column_stack([np.full(len(pairs), kind), np.arange(len(pairs)), pairs[:, 0], other])
-        for kind, pairs, other in (
-            (0, box, box[:, 1] + links),
-            (1, sphere, sphere[:, 1] + links),
-            (2, link, link[:, 1]),
-            (3, objects, objects[:, 1] + links),
+        np.column_stack([np.full(len(pairs), kind), index, pairs[:, 0], other])
+        for kind, pairs, index, other in (
+            (0, box, np.arange(len(box)), box[:, 1] + links),
+            (1, sphere, np.arange(len(sphere)), sphere[:, 1] + links),
+            (2, link, np.arange(len(link)), link[:, 1]),
+            (3, parts, parts[:, 2], parts[:, 1] + links + obstacles),
         )
     ]
     return np.ascontiguousarray(np.concatenate(rows).astype(np.int64).reshape(-1, 4))
@@ -504,14 +508,9 @@ def kernel_tables(fast: FastLinks) -> linkskernel.KernelTables:
         link_pairs=i64(layout.link_pairs),
         link_reach2=f64(layout.link_reach) ** 2,
         object_pairs=i64(layout.object_pairs),
-        object_reach2=f64(layout.object_reach) ** 2,
-        flat_pairs=_flat_pairs(
-            i64(layout.box_pairs),
-            i64(layout.sphere_pairs),
-            i64(layout.link_pairs),
-            i64(layout.object_pairs),
-            layout.num_links,
-        ),
+        part_centre=f64(layout.part_centre),
+        part_radius=f64(layout.part_radius),
+        flat_pairs=_flat_pairs(layout),
         flat_reach2=np.concatenate(
             [
                 f64(r) ** 2
@@ -519,7 +518,7 @@ def kernel_tables(fast: FastLinks) -> linkskernel.KernelTables:
                     layout.box_reach,
                     layout.sphere_reach,
                     layout.link_reach,
-                    layout.object_reach,
+                    layout.part_reach,
                 )
             ]
         ),

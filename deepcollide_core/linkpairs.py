@@ -10,8 +10,9 @@ PyBullet hulls inflated by the collision margin, and `KEYPOINTS` points in the l
 centre of its bounding box and the two extremes along each principal axis) that the pair
 networks read the link's pose from. `PairLayout` holds a scene's links and obstacles as tensors
 and finds the candidate pairs of a batch of link frames (`candidates`). A mesh or a point cloud
-is an "object": a frame of its own and a bounding sphere about its origin
-(`geometry.obstacles.object_frame`), whatever its triangles or points.
+is an "object": a frame of its own (`geometry.obstacles.object_frame`) and, for the broadphase,
+a few dozen covering spheres ("parts", `geometry.obstacles.covering_spheres`), whatever its
+triangles or points: a link is a candidate of an object while its sphere nears one of them.
 
 Global link indices run robot-major with each robot's base link first, then PyBullet's link
 order (`SceneKinematics.link_frames` plus the base), so global link g of robot r is local
@@ -32,11 +33,18 @@ from torch import nn
 
 from deepcollide_core.errors import InvalidInput
 from deepcollide_core.geometry.links import link_geometries
-from deepcollide_core.geometry.obstacles import object_frame
+from deepcollide_core.geometry.obstacles import covering_spheres, object_frame
 from deepcollide_core.geometry.reach import static_reach
 from deepcollide_core.kinematics import SceneKinematics
 from deepcollide_core.rotations import rotation_from_quaternion
-from deepcollide_core.scene import BoxObstacle, Scene, SphereObstacle, resolve_urdf
+from deepcollide_core.scene import (
+    BoxObstacle,
+    MeshObstacle,
+    PointsObstacle,
+    Scene,
+    SphereObstacle,
+    resolve_urdf,
+)
 
 __all__ = [
     "BROADPHASE_MARGIN",
@@ -196,7 +204,10 @@ class PairLayout(nn.Module):
     sphere_pairs: torch.Tensor
     sphere_reach: torch.Tensor
     object_pairs: torch.Tensor
-    object_reach: torch.Tensor
+    part_pairs: torch.Tensor
+    part_reach: torch.Tensor
+    part_centre: torch.Tensor
+    part_radius: torch.Tensor
     link_pairs: torch.Tensor
     link_reach: torch.Tensor
     base_rotation: torch.Tensor
@@ -280,7 +291,7 @@ class PairLayout(nn.Module):
         collides = [types[t].collides for t in link_type]
         anchors, reaches = _static_reach(kinematics, link_type, link_robot, self.offsets, types)
         obstacle_at = np.array(positions, dtype=np.float64).reshape(-1, 3)
-        for wanted in ("box", "sphere", "object"):
+        for wanted in ("box", "sphere"):
             pairs, reach = [], []
             for g in range(self.num_links):
                 for o in range(self.num_obstacles):
@@ -292,6 +303,7 @@ class PairLayout(nn.Module):
                         reach.append(types[link_type[g]].radius + bound[o] + BROADPHASE_MARGIN)
             self._constant(f"{wanted}_pairs", torch.tensor(pairs, dtype=torch.long).reshape(-1, 2))
             self._constant(f"{wanted}_reach", torch.tensor(reach, dtype=f32))
+        self._object_parts(obstacles, kind, collides, anchors, reaches)
         links, link_reach = [], []
         for a in range(self.num_links):
             for b in range(self.num_links):
@@ -309,6 +321,45 @@ class PairLayout(nn.Module):
         self.moving_links = [
             g for g in range(self.num_links) if g - self.offsets[link_robot[g]] > 0
         ]  # global index of each row of link_frames
+
+    def _object_parts(
+        self,
+        obstacles: Sequence[object],
+        kind: list[str],
+        collides: list[bool],
+        anchors: np.ndarray,
+        reaches: np.ndarray,
+    ) -> None:
+        """The objects' parts (`part_centre`, `part_radius`) and the link–part pairs that can
+        ever meet (`part_pairs`: link, part, index of its link–object pair in `object_pairs`),
+        each with the distance of centres below which it is a candidate (`part_reach`)."""
+        centres, radii, owner = [], [], []
+        for o, obstacle in enumerate(obstacles):
+            if kind[o] == "object":
+                assert isinstance(obstacle, MeshObstacle | PointsObstacle)
+                c, r = covering_spheres(obstacle)
+                centres.append(c)
+                radii.append(r)
+                owner += [o] * len(r)
+        centre = np.concatenate(centres) if centres else np.zeros((0, 3))
+        radius = np.concatenate(radii) if radii else np.zeros(0)
+        object_pairs: dict[tuple[int, int], int] = {}
+        parts, reach = [], []
+        for g in range(self.num_links):
+            if not collides[g]:
+                continue
+            link_radius = self.types[int(self.link_type[g])].radius
+            gap = np.linalg.norm(centre - anchors[g], axis=1)
+            for part in np.flatnonzero(gap <= reaches[g] + radius + BROADPHASE_MARGIN).tolist():
+                pair = object_pairs.setdefault((g, owner[part]), len(object_pairs))
+                parts.append((g, part, pair))
+                reach.append(link_radius + radius[part] + BROADPHASE_MARGIN)
+        f32 = torch.float32
+        self._constant("object_pairs", torch.tensor(list(object_pairs)).long().reshape(-1, 2))
+        self._constant("part_pairs", torch.tensor(parts, dtype=torch.long).reshape(-1, 3))
+        self._constant("part_reach", torch.tensor(reach, dtype=f32))
+        self._constant("part_centre", torch.tensor(centre, dtype=f32).reshape(-1, 3))
+        self._constant("part_radius", torch.tensor(radius, dtype=f32))
 
     def _constant(self, name: str, value: torch.Tensor) -> None:
         """A buffer that moves with the module but is not saved: it derives from the config."""
@@ -335,19 +386,31 @@ class PairLayout(nn.Module):
         for pairs, reach in (
             (self.box_pairs, self.box_reach),
             (self.sphere_pairs, self.sphere_reach),
-            (self.object_pairs, self.object_reach),
         ):
             points = self.obstacle_position.to(dtype).index_select(0, pairs[:, 1])
             gap = centres.index_select(1, pairs[:, 0]) - points  # (n, P, 3)
             row, p = ((gap * gap).sum(dim=2) < reach.to(dtype) ** 2).nonzero(as_tuple=True)
             picked = pairs.index_select(0, p)
             found += [row, picked[:, 0], picked[:, 1]]
+        found += self._object_candidates(centres)
         pairs = self.link_pairs
         gap = centres.index_select(1, pairs[:, 0]) - centres.index_select(1, pairs[:, 1])
         row, p = ((gap * gap).sum(dim=2) < self.link_reach.to(dtype) ** 2).nonzero(as_tuple=True)
         picked = pairs.index_select(0, p)
         found += [row, picked[:, 0], picked[:, 1]]
         return Candidates(*found)
+
+    def _object_candidates(self, centres: torch.Tensor) -> list[torch.Tensor]:
+        """(row, link, obstacle) of the link–object pairs with a part near the link's sphere
+        (once each, however many of its parts are)."""
+        parts, count = self.part_pairs, len(self.object_pairs)
+        points = self.part_centre.to(centres.dtype).index_select(0, parts[:, 1])
+        gap = centres.index_select(1, parts[:, 0]) - points
+        near = (gap * gap).sum(dim=2) < self.part_reach.to(centres.dtype) ** 2
+        row, p = near.nonzero(as_tuple=True)
+        key = torch.unique(row * count + parts[p, 2])  # sorted: configuration-major
+        picked = self.object_pairs.index_select(0, key % max(count, 1))
+        return [key // max(count, 1), picked[:, 0], picked[:, 1]]
 
     def robot_link(self, g: int) -> tuple[int, int]:
         """(robot, PyBullet link index) of global link g."""

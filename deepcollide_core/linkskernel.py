@@ -73,9 +73,11 @@ class KernelTables(NamedTuple):
     link_pairs: np.ndarray  # (Pl, 2) int64: (global link, global link)
     link_reach2: np.ndarray
     object_pairs: np.ndarray  # (Po, 2) int64: (global link, obstacle): meshes and clouds
-    object_reach2: np.ndarray
+    part_centre: np.ndarray  # (S, 3) the objects' covering spheres (linkpairs: parts)
+    part_radius: np.ndarray  # (S,)
     flat_pairs: np.ndarray  # (P, 4) int64, every pair above: kind (0 box, 1 sphere, 2 link,
-    # 3 object), index in its kind, global link, the other end in [links (G); obstacles (O)]
+    # 3 object), index in its kind, global link, the other end in [links (G); obstacles (O);
+    # parts (S)]: an object pair has an entry per part that can meet its link
     flat_reach2: np.ndarray  # (P,)
     box_margin: np.ndarray  # (Pb,) the pair's term margin (metres), subtracted from its answer
     sphere_margin: np.ndarray
@@ -476,6 +478,8 @@ class _Workspace(NamedTuple):
     h1: np.ndarray  # (NET_ROWS, H) float32
     h2: np.ndarray
     values: np.ndarray  # (NET_ROWS,) float32
+    seen: np.ndarray  # (Po,) int64: the `visit` an object pair was last listed in
+    visit: np.ndarray  # (1,) int64: configurations settled so far, this one included
 
 
 @_jit
@@ -498,7 +502,7 @@ def _workspace(t: KernelTables, nets: KernelNets) -> _Workspace:
         np.zeros((links, 4, 4)),
         np.zeros((t.parent.shape[0], 4, 4)),
         np.empty((4, 4)),
-        np.concatenate((np.zeros((links, 3)), t.obstacle_position)),
+        np.concatenate((np.zeros((links, 3)), t.obstacle_position, t.part_centre)),
         np.empty((2, max(t.outer_centres.shape[1], t.inner_centres.shape[1]), 3)),
         np.empty(pairs, dtype=np.int64),
         np.empty(pairs, dtype=np.int64),
@@ -513,6 +517,8 @@ def _workspace(t: KernelTables, nets: KernelNets) -> _Workspace:
         np.empty((NET_ROWS, hidden), dtype=np.float32),
         np.empty((NET_ROWS, hidden), dtype=np.float32),
         np.empty(NET_ROWS, dtype=np.float32),
+        np.zeros(t.object_pairs.shape[0], dtype=np.int64),
+        np.zeros(1, dtype=np.int64),
     )
 
 
@@ -620,6 +626,7 @@ def _settle(
     `relevant` are skipped too: the clearance stays exact wherever it is ≤ `relevant`."""
     if lowest[owner] <= stop:
         return True
+    w.visit[0] += 1
     frames, centres = w.frames, w.centres
     _frames_one(
         q,
@@ -654,6 +661,8 @@ def _settle(
         if gap2 >= t.flat_reach2[r]:
             continue
         kind, p = t.flat_pairs[r, 0], t.flat_pairs[r, 1]
+        if kind == 3 and w.seen[p] == w.visit[0]:
+            continue  # this object pair is listed already: another of its parts is near
         margin = _pair_margin(t, kind, p)
         g, other = first, second if kind == 2 else second - links
         ub = np.inf
@@ -664,8 +673,10 @@ def _settle(
                 near = _box_gap(
                     centres[g], t.obstacle_rotation[other], centres[second], t.obstacle_half[other]
                 )
+            elif kind == 3:  # this part's distance: the pair is near if one of its parts is
+                near = math.sqrt(gap2) - t.part_radius[other - t.obstacle_position.shape[0]]
             else:
-                near = math.sqrt(gap2) - (t.obstacle_radius[other] if kind != 2 else 0.0)
+                near = math.sqrt(gap2) - (t.obstacle_radius[other] if kind == 1 else 0.0)
             near -= t.outer_reach[g] + (t.outer_reach[other] if kind == 2 else 0.0)
             if near - margin > relevant:
                 continue
@@ -694,6 +705,8 @@ def _settle(
                     if value <= stop:
                         return True
                     continue
+        if kind == 3:
+            w.seen[p] = w.visit[0]
         w.pair_kind[count], w.pair_index[count], w.pair_ub[count] = kind, p, ub
         count += 1
     for r in range(count):

@@ -31,7 +31,9 @@ from deepcollide_core.scene import (
 __all__ = [
     "BoundingBox",
     "ObjectFrame",
+    "PART_SIZE",
     "bounding_boxes",
+    "covering_spheres",
     "object_frame",
     "object_pieces",
     "obstacle_size",
@@ -76,6 +78,10 @@ def obstacle_size(obstacle: Obstacle) -> float:
         return obstacle.size
     points = np.concatenate([piece.outer.vertices for piece in object_pieces(obstacle)])
     return float((points.max(axis=0) - points.min(axis=0)).min())
+
+
+PART_SIZE = 0.25
+"""Metres: about how far across each of an object's covering spheres is (`covering_spheres`)."""
 
 
 @dataclass(frozen=True)
@@ -129,3 +135,47 @@ def object_frame(obstacle: MeshObstacle | PointsObstacle, index: int) -> ObjectF
     bound = float(np.linalg.norm(vertices - origin, axis=1).max()) + margin
     rotation = rotation_from_quaternion(obstacle.orientation)
     return ObjectFrame(rotation, origin, bound, f"{obstacle.source} x{obstacle.scale:g}")
+
+
+def covering_spheres(
+    obstacle: MeshObstacle | PointsObstacle, size: float = PART_SIZE
+) -> tuple[np.ndarray, np.ndarray]:
+    """Spheres (centres (S, 3), radii (S,), world frame) whose union holds the obstacle as it
+    collides (margin or point radius included), each about `size` across: what the pair
+    kind's broadphase tests a link against, so that a link by a table's leg is no candidate
+    of its far edge. A mesh: a grid over each convex piece's bounding box, keeping the cells
+    whose sphere meets the piece; a cloud: its points split at the median of their longest
+    side until a part is `size` across, a sphere per part."""
+    if isinstance(obstacle, PointsObstacle):
+        return _cloud_spheres(np.asarray(obstacle.points, dtype=np.float64), obstacle.radius, size)
+    rotation = rotation_from_quaternion(obstacle.orientation)
+    position = np.asarray(obstacle.position, dtype=np.float64)
+    centres, radii = [], []
+    for piece, box in zip(object_pieces(obstacle), bounding_boxes(obstacle), strict=True):
+        cells = np.maximum(1, np.ceil(2 * box.half_extents / size)).astype(np.int64)
+        steps = [(np.arange(c) + 0.5) / c * 2 - 1 for c in cells]  # cell centres in [−1, 1]
+        grid = np.stack(np.meshgrid(*steps, indexing="ij"), axis=-1).reshape(-1, 3)
+        world = (grid * box.half_extents) @ box.rotation.T + box.centre
+        radius = float(np.linalg.norm(box.half_extents / cells))
+        # A sphere meeting the piece inflated by its margin has every plane value ≤ r + margin.
+        meets = piece.outer.within((world - position) @ rotation, radius + piece.margin)
+        centres.append(world[meets])
+        radii.append(np.full(int(meets.sum()), radius))
+    return np.concatenate(centres), np.concatenate(radii)
+
+
+def _cloud_spheres(points: np.ndarray, radius: float, size: float) -> tuple[np.ndarray, np.ndarray]:
+    centres, radii = [], []
+    parts = [points]
+    while parts:
+        part = parts.pop()
+        low, high = part.min(axis=0), part.max(axis=0)
+        if (high - low).max() <= size or len(part) == 1:
+            centre = 0.5 * (low + high)
+            centres.append(centre)
+            radii.append(float(np.linalg.norm(part - centre, axis=1).max()) + radius)
+            continue
+        order = np.argsort(part[:, int(np.argmax(high - low))], kind="stable")
+        half = len(part) // 2
+        parts += [part[order[:half]], part[order[half:]]]
+    return np.array(centres).reshape(-1, 3), np.array(radii)

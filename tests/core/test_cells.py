@@ -12,7 +12,12 @@ from deepcollide_core.clearance import MAX_DISTANCE, ClearanceWorld
 from deepcollide_core.clouds import CloudDistances, point_triangle_distance
 from deepcollide_core.fastlinks import FastLinks
 from deepcollide_core.geometry.links import link_geometries
-from deepcollide_core.geometry.obstacles import placed_vertices
+from deepcollide_core.geometry.obstacles import (
+    bounding_boxes,
+    covering_spheres,
+    object_pieces,
+    placed_vertices,
+)
 from deepcollide_core.kinematics import SceneKinematics
 from deepcollide_core.linkpairs import PairLayout
 from deepcollide_core.models.links import PROVEN_OFFSET, LinksHead
@@ -21,6 +26,7 @@ from deepcollide_core.planners.coalworld import CoalWorld
 from deepcollide_core.predictor import Predictor
 from deepcollide_core.registry import Registry
 from deepcollide_core.render import render_scene_png
+from deepcollide_core.rotations import rotation_from_quaternion
 from deepcollide_core.scene import (
     MAX_CELL_FURNITURE,
     MAX_POINTS,
@@ -169,6 +175,33 @@ def test_cloud_distances_are_the_nearest_point_of_every_hull() -> None:
             brute[k] = min(brute[k], (gap - cloud.radius - piece.margin).min())
     assert (found < 0).any() and ((found > 0) & (found < 0.15)).any()
     np.testing.assert_allclose(found, brute, atol=1e-6)
+
+
+@pytest.mark.parametrize("arrangement", ["cell", "cell-points"])
+def test_an_objects_parts_hold_all_of_it_as_it_collides(arrangement: str) -> None:
+    """The pair kind's broadphase tests links against these spheres only: a point of the
+    object (inflated by its margin or point radius) outside them would be a missed pair."""
+    scene = generate_cell(CELL.model_copy(update={"arrangement": arrangement, "points": 1500}))
+    rng = np.random.default_rng(0)
+    for obstacle in scene.obstacles:
+        assert isinstance(obstacle, MeshObstacle | PointsObstacle)
+        centres, radii = covering_spheres(obstacle)
+        assert 1 < len(radii) < 400
+        if isinstance(obstacle, PointsObstacle):
+            points = np.asarray(obstacle.points)
+            reach = np.full(len(points), obstacle.radius)
+        else:
+            rotation = rotation_from_quaternion(obstacle.orientation)
+            chunks = []
+            for piece, box in zip(object_pieces(obstacle), bounding_boxes(obstacle), strict=True):
+                grid = rng.uniform(-1, 1, (4000, 3)) * box.half_extents @ box.rotation.T
+                world = grid + box.centre
+                local = (world - np.asarray(obstacle.position)) @ rotation
+                chunks.append(world[piece.outer.within(local, piece.margin)])
+            points = np.concatenate(chunks)
+            reach = np.zeros(len(points))
+        gap = np.linalg.norm(points[:, None] - centres[None], axis=2) + reach[:, None]
+        assert len(points) > 100 and (gap <= radii[None] + 1e-9).any(axis=1).all()
 
 
 @pytest.mark.parametrize("arrangement", ["cell", "cell-points"])
