@@ -1,13 +1,18 @@
-"""Point-cloud obstacles: a geometric checker's cost grows with the points, a learned one's not.
+"""Point clouds and meshes: a geometric checker's cost grows with the points or triangles, a
+learned one's not.
 
 Per cloud size (the `cell-points` arrangement of `--robots` iiwas and `--furniture` pieces,
-seed 0, the camera's points set to 1 000 … 100 000), on the same uniform configurations:
+seed 0, the camera's points set to 1 000 … 100 000) or, with `--triangles`, per mesh size (the
+`cell` arrangement's furniture and, between the arms, one uploaded object of 1 000 … 100 000
+triangles: a tessellated ellipsoid, one convex piece, the same shape at every size, as a dense
+scan would give), on the same uniform configurations:
 
 - the labeler (`CollisionWorld.label`: PyBullet for the arms, clouds.py's exact k-d tree and
   hull contacts for the points), batch `--rows`;
 - PyBullet with one sphere body per point (what a user of PyBullet alone would build), up to
-  `--bodies-max` points, on the first `--bodies-rows` rows;
-- Coal (a sphere per point in the obstacles' AABB tree, `planners.coalworld`);
+  `--bodies-max` points, on the first `--bodies-rows` rows (for meshes the labeler is PyBullet);
+- Coal (a sphere per point in the obstacles' AABB tree, or the mesh's convex piece,
+  `planners.coalworld`);
 - the sphere checker (`spheres` kind: each point a sphere obstacle), up to `--spheres-max`
   points: µs per configuration and the collisions it misses (none: it is conservative);
 - one planner edge each (`--edges` 1.5 rad edges from free configurations, as
@@ -21,17 +26,19 @@ seed 0, the camera's points set to 1 000 … 100 000), on the same uniform confi
   the certified safety level 0.995 on those rows (certified on its 4 000-row calibration
   split, no term top-up).
 
-Prints one table, writes benchmarks/out/clouds.json. Timings are single runs on a shared
-machine: run alone and quote ratios measured in the same run.
+Prints one table, writes benchmarks/out/clouds.json (meshes.json with `--triangles`). Timings
+are single runs on a shared machine: run alone and quote ratios measured in the same run.
 
     python benchmarks/clouds.py --points 1000 10000 100000 --train 5000 --epochs 20 --rows 1000
     python benchmarks/clouds.py --points 4096        # the paper's 30 000 labels, default recipes
+    python benchmarks/clouds.py --triangles 1000 10000 100000 --train 5000 --epochs 20 --rows 1000
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import tempfile
 import time
 from collections.abc import Callable
@@ -39,18 +46,24 @@ from functools import partial
 from pathlib import Path
 from typing import Any
 
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
 import numpy as np
 import pybullet
 import torch
 from edges import RESOLUTION, planner_edges, pybullet_edge
 
 from deepcollide_core.cells import generate_cell
+from deepcollide_core.meshfiles import check_mesh, use_mesh_dir
 from deepcollide_core.pipeline import run_training
 from deepcollide_core.planners.coalworld import CoalEdges, CoalWorld
 from deepcollide_core.predictor import Predictor
 from deepcollide_core.registry import Registry
 from deepcollide_core.scene import (
     GenerateSpec,
+    MeshObstacle,
     PointsObstacle,
     Scene,
     SphereObstacle,
@@ -112,11 +125,11 @@ SAFETY = 0.995
 
 
 def _train(
-    scene_spec: GenerateSpec, kind: str, train: int, epochs: int | None, registry: Registry
+    scene: dict[str, Any], kind: str, train: int, epochs: int | None, registry: Registry
 ) -> Predictor:
     request = TrainingRequest.model_validate(
         {
-            "scene": {"generate": scene_spec.model_dump()},
+            "scene": scene,
             "dataset": {"train": train, "test": 1000, "calibration": 4000, "term_positives": 0},
             "model": {"kind": kind, "params": {} if epochs is None else {"epochs": epochs}},
         }
@@ -139,28 +152,86 @@ def _model_columns(
     return row
 
 
-def measure(
+def _cloud_scene(
     size: int, args: argparse.Namespace, registry: Registry
-) -> tuple[dict[str, float], dict[str, Predictor], np.ndarray]:
-    """One cloud size's row, its trained predictors (by column prefix) and the rows it was
-    measured on."""
+) -> tuple[Scene, dict[str, Any]]:
+    """The `cell-points` cell with `size` points, and the request's scene that generates it."""
     spec = GenerateSpec(
         robots=args.robots, obstacles=args.furniture, arrangement="cell-points", seed=0, points=size
     )
-    scene = generate_cell(spec)
-    (cloud,) = scene.obstacles
-    assert isinstance(cloud, PointsObstacle)
+    return generate_cell(spec), {"generate": spec.model_dump()}
+
+
+SCAN_RADII = (0.3, 0.22, 0.18)
+"""Metres: the half-axes of the tessellated object the mesh family places between the arms."""
+
+
+def tessellated_ellipsoid(triangles: int, radii: tuple[float, float, float]) -> bytes:
+    """An OBJ of an ellipsoid in about `triangles` triangles: `rings` latitude rings of twice
+    as many segments, fans at the poles."""
+    rings = max(3, round(math.sqrt(triangles / 4)))
+    segments = 2 * rings
+    theta = np.linspace(0, math.pi, rings + 1)[1:-1]  # the rings between the poles
+    phi = np.linspace(0, 2 * math.pi, segments, endpoint=False)
+    t, p = np.meshgrid(theta, phi, indexing="ij")
+    ring = np.stack([np.sin(t) * np.cos(p), np.sin(t) * np.sin(p), np.cos(t)], axis=-1)
+    vertices = np.concatenate([[[0, 0, 1]], ring.reshape(-1, 3), [[0, 0, -1]]]) * radii
+    index = (np.arange(rings - 1)[:, None] * segments + np.arange(segments)[None]) + 2  # 1-based
+    following = np.roll(index, -1, axis=1)
+    faces = [np.stack([np.ones(segments, int), following[0], index[0]], axis=1)]
+    faces.append(
+        np.concatenate(
+            [
+                np.stack([index[:-1], index[1:], following[1:]], axis=-1).reshape(-1, 3),
+                np.stack([index[:-1], following[1:], following[:-1]], axis=-1).reshape(-1, 3),
+            ]
+        )
+    )
+    faces.append(np.stack([np.full(segments, len(vertices)), index[-1], following[-1]], axis=1))
+    lines = [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in vertices]
+    lines += [f"f {a} {b} {c}" for a, b, c in np.concatenate(faces)]
+    return ("\n".join(lines) + "\n").encode()
+
+
+def _mesh_scene(
+    size: int, args: argparse.Namespace, registry: Registry
+) -> tuple[Scene, dict[str, Any]]:
+    """The `cell` cell with an uploaded ellipsoid of about `size` triangles between its first
+    two arms (or beside the one), and that scene as a request names it."""
+    cell = generate_cell(
+        GenerateSpec(robots=args.robots, obstacles=args.furniture, arrangement="cell", seed=0)
+    )
+    upload = check_mesh(tessellated_ellipsoid(size, SCAN_RADII), "obj")
+    registry.put_mesh(upload)
+    bases = np.array([robot.base_position for robot in cell.robots])
+    centre = bases[:2].mean(axis=0) if len(bases) > 1 else bases[0] + (0.6, 0, 0)
+    scan = MeshObstacle(mesh=upload.mesh_id, position=(centre[0], centre[1], 0.45))
+    scene = Scene(robots=cell.robots, obstacles=[*cell.obstacles, scan])
+    return scene, scene.model_dump(mode="json")
+
+
+def _size_key(args: argparse.Namespace) -> str:
+    return "triangles" if args.triangles else "points"
+
+
+def measure(
+    size: int, args: argparse.Namespace, registry: Registry
+) -> tuple[dict[str, float], dict[str, Predictor], np.ndarray]:
+    """One cloud or mesh size's row, its trained predictors (by column prefix) and the rows it
+    was measured on."""
+    scene, request_scene = (_mesh_scene if args.triangles else _cloud_scene)(size, args, registry)
     with CollisionWorld(scene) as world:
         q = np.random.default_rng(7).uniform(world.lower, world.upper, (args.rows, world.dof))
         labeler_us = _per_config_us(world.label, q)
         truth = world.label(q).collision.astype(bool)
         edges = planner_edges(world, args.edges, seed=3)
         labeler_edge_us = _median_us(partial(pybullet_edge, world), edges)
-    row: dict[str, float] = {"points": size, "collision_rate": float(truth.mean())}
+    row: dict[str, float] = {_size_key(args): size, "collision_rate": float(truth.mean())}
     row["labeler_us"], row["labeler_edge_us"] = labeler_us, labeler_edge_us
-    if size <= args.bodies_max:
+    clouds = [o for o in scene.obstacles if isinstance(o, PointsObstacle)]
+    if clouds and size <= args.bodies_max:
         row["pybullet_bodies_us"], row["pybullet_bodies_edge_us"] = _pybullet_bodies_us(
-            scene, cloud, q[: args.bodies_rows], edges
+            scene, clouds[0], q[: args.bodies_rows], edges
         )
     start = time.perf_counter()
     coal = CoalWorld(scene)
@@ -181,7 +252,9 @@ def measure(
         row["spheres_tnr"] = float((~called & ~truth).sum() / max((~truth).sum(), 1))
     predictors = {}
     for kind in args.kinds:
-        predictor = predictors[KINDS[kind]] = _train(spec, kind, args.train, args.epochs, registry)
+        predictor = predictors[KINDS[kind]] = _train(
+            request_scene, kind, args.train, args.epochs, registry
+        )
         row.update(_model_columns(predictor, KINDS[kind], q, truth, edges))
     return row, predictors, q
 
@@ -205,6 +278,7 @@ def time_models(measured: list[tuple[dict[str, float], dict[str, Predictor], np.
 
 COLUMNS = [
     ("points", "points", "{:.0f}"),
+    ("triangles", "triangles", "{:.0f}"),
     ("collision_rate", "collides", "{:.1%}"),
     ("labeler_us", "labeler µs", "{:.0f}"),
     ("pybullet_bodies_us", "PyBullet bodies µs", "{:.0f}"),
@@ -230,17 +304,57 @@ COLUMNS = [
 
 
 def table(rows: list[dict[str, float]]) -> str:
-    lines = ["| " + " | ".join(title for _, title, _ in COLUMNS) + " |"]
-    lines.append("|" + "---|" * len(COLUMNS))
+    """The columns some row has, one line per row ("–" where a row lacks one)."""
+    columns = [c for c in COLUMNS if any(c[0] in row for row in rows)]
+    lines = ["| " + " | ".join(title for _, title, _ in columns) + " |"]
+    lines.append("|" + "---|" * len(columns))
     for row in rows:
-        cells = [fmt.format(row[key]) if key in row else "–" for key, _, fmt in COLUMNS]
+        cells = [fmt.format(row[key]) if key in row else "–" for key, _, fmt in columns]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+FIGURE = Path(__file__).parent.parent / "docs" / "figures" / "clouds-meshes-scaling.png"
+SERIES = [
+    ("pybullet_bodies_us", "PyBullet, a body per point"),
+    ("labeler_us", "PyBullet (meshes) / our exact contacts (clouds)"),
+    ("coal_us", "Coal"),
+    ("spheres_us", "spheres (conservative)"),
+    ("net_batch5000_us", "paper's network"),
+    ("links_batch5000_us", "pair networks (deepcollide-links)"),
+]
+
+
+def plot_scaling() -> None:
+    """The figure of every family measured so far (clouds.json, meshes.json): µs per
+    configuration against points or triangles, one line per checker."""
+    families = [
+        (key, json.loads(path.read_text())["rows"])
+        for key, path in (("points", OUT), ("triangles", OUT.with_name("meshes.json")))
+        if path.is_file()
+    ]
+    figure, axes = plt.subplots(1, len(families), figsize=(5.2 * len(families), 3.8), squeeze=False)
+    for axis, (key, rows) in zip(axes[0], families, strict=True):
+        for column, label in SERIES:
+            points = [(row[key], row[column]) for row in rows if column in row]
+            if points:
+                axis.plot(*zip(*points, strict=True), marker="o", label=label)
+        axis.set_xscale("log")
+        axis.set_yscale("log")
+        axis.set_xlabel(f"{key} (cell of 2 iiwas, seed 0)")
+        axis.set_ylabel("µs per configuration (batch 5 000 for the models)")
+    axes[0][-1].legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=8)
+    figure.tight_layout()
+    FIGURE.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(FIGURE, dpi=120)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--points", type=int, nargs="+", default=[1000, 10_000, 100_000])
+    parser.add_argument(
+        "--triangles", type=int, nargs="+", help="measure meshes of these sizes instead of clouds"
+    )
     parser.add_argument("--robots", type=int, default=2)
     parser.add_argument("--furniture", type=int, default=4)
     parser.add_argument("--rows", type=int, default=2000)
@@ -255,15 +369,18 @@ def main() -> None:
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as directory:
         registry = Registry(Path(directory))
+        use_mesh_dir(registry.meshes_dir)
         measured = []
-        for size in args.points:
+        for size in args.triangles or args.points:
             measured.append(measure(size, args, registry))
             print(table([measured[-1][0]]), flush=True)
         time_models(measured)
     rows = [row for row, _, _ in measured]
     print(table(rows))
-    OUT.parent.mkdir(parents=True, exist_ok=True)
-    OUT.write_text(json.dumps({"args": vars(args), "rows": rows}, indent=2))
+    out = OUT.with_name("meshes.json") if args.triangles else OUT
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"args": vars(args), "rows": rows}, indent=2))
+    plot_scaling()
 
 
 if __name__ == "__main__":

@@ -5,12 +5,11 @@ from __future__ import annotations
 import pybullet
 
 from deepcollide_core.scene import (
-    MESH_SUFFIXES,
     BoxObstacle,
     MeshObstacle,
     PointsObstacle,
     SphereObstacle,
-    resolve_data_file,
+    resolve_mesh,
     resolve_urdf,
 )
 
@@ -40,7 +39,7 @@ def add_obstacle(
     elif isinstance(obstacle, SphereObstacle):
         shape = {"shapeType": pybullet.GEOM_SPHERE, "radius": obstacle.radius}
     else:
-        path = resolve_data_file(obstacle.source, MESH_SUFFIXES)
+        path = resolve_mesh(obstacle.source)
         shape = {"shapeType": pybullet.GEOM_MESH, "fileName": str(path)}
         shape["meshScale"] = [obstacle.scale] * 3
     collision = pybullet.createCollisionShape(physicsClientId=client, **shape)

@@ -45,6 +45,7 @@ from safetensors.torch import save_file
 from deepcollide_core.dataset import Dataset
 from deepcollide_core.errors import ArtifactCorrupt, IncompatibleModel, InvalidInput, NotFound
 from deepcollide_core.manifest import Manifest
+from deepcollide_core.meshfiles import MESH_ID_PATTERN, MeshUpload
 from deepcollide_core.scene import Scene
 from deepcollide_core.spec import DATASET_ID_PATTERN
 from deepcollide_core.uploads import Upload
@@ -73,6 +74,7 @@ MODEL_ID = re.compile(r"^m-[0-9a-f]{16}$")
 CHUNK_KEY = re.compile(r"^[a-z0-9-]{1,80}$")
 SWEEP_ID = re.compile(r"^w-[0-9a-f]{16}$")
 DATASET_ID = re.compile(DATASET_ID_PATTERN)
+MESH_ID = re.compile(MESH_ID_PATTERN)
 DATASET_LABELS = "labels.npz"
 DATASET_INFO = "dataset.json"
 
@@ -121,6 +123,8 @@ class Registry:
         self.chunks_dir = self.root / "chunks"
         self.tmp_dir = self.root / "tmp"
         self.datasets_dir = self.root / "datasets"
+        self.meshes_dir = self.root / "meshes"
+        """Uploaded meshes, `<id>.<format>` beside `<id>.json` (its info, written last)."""
         self.geometry_dir = self.root / "geometry"
         """Per-URDF geometry fits (sphere coverings), shared by every model of that robot."""
         for directory in (self.scenes_dir, self.models_dir, self.chunks_dir, self.tmp_dir):
@@ -417,6 +421,33 @@ class Registry:
         if upload.dataset_id != dataset_id:
             raise ArtifactCorrupt(f"dataset {dataset_id}: stored rows hash to {upload.dataset_id}")
         return upload
+
+    # Uploaded meshes ---------------------------------------------------------------------
+
+    def _mesh_info_path(self, mesh_id: str) -> Path:
+        return self.meshes_dir / f"{_check(MESH_ID, mesh_id, 'mesh id')}.json"
+
+    def put_mesh(self, upload: MeshUpload) -> dict[str, Any]:
+        """Store a checked mesh under its content hash: the file first, then its info, each by
+        an atomic rename, so an info file always has its mesh. Storing it again writes nothing."""
+        info = upload.info()
+        target = self._mesh_info_path(upload.mesh_id)
+        if target.is_file():
+            return info
+        self.meshes_dir.mkdir(exist_ok=True)
+        self._atomic_write(self.meshes_dir / f"{upload.mesh_id}.{upload.format}", upload.data)
+        self._atomic_write(target, json.dumps(info, indent=2).encode())
+        return info
+
+    def mesh_info(self, mesh_id: str) -> dict[str, Any]:
+        """The stored info of an uploaded mesh."""
+        try:
+            info: dict[str, Any] = json.loads(self._mesh_info_path(mesh_id).read_bytes())
+        except FileNotFoundError:
+            raise NotFound(f"mesh {mesh_id} not found") from None
+        except (OSError, ValueError) as exc:
+            raise ArtifactCorrupt(f"mesh {mesh_id}: info unreadable: {exc}") from exc
+        return info
 
     # Sweeps --------------------------------------------------------------------------------
 

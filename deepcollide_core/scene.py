@@ -18,6 +18,7 @@ import pybullet_data
 from pydantic import Field, Strict, field_validator, model_validator
 
 from deepcollide_core.errors import InvalidInput
+from deepcollide_core.meshfiles import is_mesh_id, uploaded_mesh_path
 from deepcollide_core.types import FiniteFloat, StrictModel
 
 __all__ = [
@@ -53,6 +54,7 @@ __all__ = [
     "generate_scene",
     "quaternion_from_euler",
     "resolve_data_file",
+    "resolve_mesh",
     "resolve_urdf",
 ]
 
@@ -130,11 +132,12 @@ class SphereObstacle(StrictModel):
 
 
 class MeshObstacle(StrictModel):
-    """A rigid object of `pybullet_data`: a single-link URDF (`urdf`, e.g. a table) or a mesh
-    file (`mesh`, .obj or .stl), scaled by `scale` and placed at the pose. It collides as
-    PyBullet collides it: a URDF's collision elements, one convex hull per mesh (per OBJ
-    group), inflated by PyBullet's 1 mm collision margin (`geometry.obstacles`, which also
-    reads the file and refuses a URDF of several links)."""
+    """A rigid object: a single-link URDF of `pybullet_data` (`urdf`, e.g. a table) or a mesh
+    file (`mesh`, .obj or .stl: a `pybullet_data` path or an uploaded mesh's id, `meshfiles`),
+    scaled by `scale` and placed at the pose. It collides as PyBullet collides it: a URDF's
+    collision elements, one convex hull per mesh (per OBJ group), inflated by PyBullet's 1 mm
+    collision margin (`geometry.obstacles`, which also reads the file and refuses a URDF of
+    several links)."""
 
     shape: Literal["mesh"] = "mesh"
     urdf: Annotated[str, Field(min_length=1, max_length=200)] | None = None
@@ -156,7 +159,7 @@ class MeshObstacle(StrictModel):
     @classmethod
     def _safe_mesh(cls, value: str | None) -> str | None:
         if value is not None:
-            resolve_data_file(value, MESH_SUFFIXES)
+            resolve_mesh(value)
         return value
 
     @model_validator(mode="after")
@@ -167,7 +170,7 @@ class MeshObstacle(StrictModel):
 
     @property
     def source(self) -> str:
-        """The `pybullet_data` file it is loaded from."""
+        """The file it is loaded from: a `pybullet_data` path or an uploaded mesh's id."""
         return self.urdf if self.urdf is not None else str(self.mesh)
 
 
@@ -268,6 +271,14 @@ class GenerateSpec(StrictModel):
                 f"of furniture; obstacles = {self.obstacles}"
             )
         return self
+
+
+def resolve_mesh(mesh: str) -> Path:
+    """Path of a scene's `mesh`: an upload's stored file (`meshfiles`, an id "m-…") or a mesh
+    inside `pybullet_data`."""
+    if is_mesh_id(mesh):
+        return uploaded_mesh_path(mesh)
+    return resolve_data_file(mesh, MESH_SUFFIXES)
 
 
 def resolve_urdf(urdf: str) -> Path:

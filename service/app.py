@@ -24,6 +24,7 @@ from fastapi_offline import FastAPIOffline
 
 from deepcollide_core import __version__
 from deepcollide_core.errors import DeepCollideError
+from deepcollide_core.meshfiles import MAX_MESH_BYTES, use_mesh_dir
 from deepcollide_core.predictor import Predictor, resolve_device
 from deepcollide_core.registry import Registry
 from service.batcher import BatcherPool
@@ -106,6 +107,7 @@ def create_app(
         store = registry
         if store is None:
             store = await anyio.to_thread.run_sync(Registry, settings.registry)
+        use_mesh_dir(store.meshes_dir)  # scenes in requests may name its uploaded meshes
         job_backend = jobs if jobs is not None else _job_backend(settings)
         executor = ThreadPoolExecutor(settings.compute_threads, thread_name_prefix="predict")
         batchers = BatcherPool()
@@ -149,7 +151,7 @@ def create_app(
     app.add_middleware(
         BodyLimitMiddleware,
         max_body_bytes=settings.max_body_bytes,
-        path_limits={"/datasets": settings.max_dataset_bytes},
+        path_limits={"/datasets": settings.max_dataset_bytes, "/meshes": MAX_MESH_BYTES},
     )
     app.add_middleware(
         ConcurrencyLimitMiddleware,

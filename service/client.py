@@ -117,6 +117,14 @@ class DeepCollideClient(Closing):
         result: dict[str, Any] = self._json("POST", "/scenes", json=body)
         return result
 
+    def upload_mesh(self, data: bytes, format: str = "obj") -> dict[str, Any]:
+        """Store a mesh file (`.obj` or `.stl` bytes): `{"mesh": "m-…", "triangles", ...}`,
+        the id a scene's `{"shape": "mesh", "mesh": ...}` names."""
+        result: dict[str, Any] = self._json(
+            "POST", "/meshes", params={"format": format}, content=data
+        )
+        return result
+
     def job(self, job_id: str) -> JobInfo:
         result: JobInfo = self._json("GET", f"/jobs/{job_id}")
         return result

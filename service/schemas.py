@@ -13,6 +13,7 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator
 from pydantic_core import PydanticCustomError
 
+from deepcollide_core.meshfiles import MeshFormat
 from deepcollide_core.scene import Robot, Scene
 from deepcollide_core.types import Device, FiniteFloat
 from service.jobs import JobInfo
@@ -195,6 +196,17 @@ class DatasetCreated(BaseModel):
 
 class DatasetOut(DatasetCreated):
     robots: list[Robot]
+
+
+class MeshOut(BaseModel):
+    mesh: str
+    """Content hash of the file: what a scene's `{"shape": "mesh", "mesh": ...}` names."""
+    format: MeshFormat
+    bytes: int
+    pieces: int
+    """Convex hulls PyBullet collides (one per OBJ group)."""
+    vertices: int
+    triangles: int
 
 
 class ModelDeleted(BaseModel):

@@ -33,6 +33,7 @@ from worker.settings import WorkerSettings, chunk_queue_name, is_gpu_queue
 
 if TYPE_CHECKING:  # they import torch or pybullet, which stay out of the parent (see above)
     from deepcollide_core.labeling import ChunkSpec
+    from deepcollide_core.meshfiles import use_mesh_dir
     from deepcollide_core.registry import Registry
 
 
@@ -66,7 +67,9 @@ def _context() -> tuple[Job, WorkerSettings, Registry]:
     if job is None:
         raise RuntimeError("worker.jobs functions run inside an RQ worker; call the pipeline")
     settings = WorkerSettings()
-    return job, settings, Registry(settings.registry)
+    registry = Registry(settings.registry)
+    use_mesh_dir(registry.meshes_dir)  # the job's scene may name the registry's uploaded meshes
+    return job, settings, registry
 
 
 def train(request_json: str, chunk_size: int | None = None) -> str:

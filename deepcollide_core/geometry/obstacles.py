@@ -20,11 +20,10 @@ from deepcollide_core.geometry.links import HULL_MARGIN, ConvexPiece, link_geome
 from deepcollide_core.geometry.meshes import read_mesh
 from deepcollide_core.rotations import rotation_from_quaternion
 from deepcollide_core.scene import (
-    MESH_SUFFIXES,
     MeshObstacle,
     Obstacle,
     PointsObstacle,
-    resolve_data_file,
+    resolve_mesh,
     resolve_urdf,
 )
 
@@ -54,7 +53,7 @@ def _pieces(urdf: str | None, mesh: str | None, scale: float) -> tuple[ConvexPie
             raise InvalidInput(f"urdf obstacle {urdf!r} has {len(links)} links; it must have one")
         pieces = [(p.outer.vertices, p.inner.vertices) for p in links[0].pieces]
     else:
-        vertices = read_mesh(resolve_data_file(str(mesh), MESH_SUFFIXES))
+        vertices = read_mesh(resolve_mesh(str(mesh)))
         pieces = [(v, v) for v in vertices]
     if not pieces:
         raise InvalidInput(f"obstacle {urdf or mesh!r} has no collision geometry")

@@ -145,6 +145,10 @@ class PlanResult:
         return float(np.linalg.norm(np.diff(self.path, axis=0), axis=1).sum())
 
 
+_EXACT_SOLUTION = "Exact solution"
+"""`PlannerStatus.asString()` of a planner that reached the goal."""
+
+
 def plan(
     si: ob.SpaceInformation,
     start: np.ndarray,
@@ -174,7 +178,9 @@ def plan(
     limit = ob.PlannerTerminationCondition(lambda: time.process_time() >= deadline)
     status = setup.solve(limit)
     path = None
-    if setup.haveExactSolutionPath():
+    # AORRTC (ompl 2.0.1) may answer "Invalid goal" with a two-state path of length 0 as its
+    # "exact" solution (seen on work cells, for every checker): only OMPL's word counts.
+    if status.asString() == _EXACT_SOLUTION and setup.haveExactSolutionPath():
         if simplify:
             setup.simplifySolution(limit)
         solution = setup.getSolutionPath()

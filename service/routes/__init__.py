@@ -3,8 +3,10 @@
 Starlette matches a request against the routes in order, so the predict routes (the hot path)
 come first."""
 
-from service.routes import datasets, jobs, models, ops, predict, scenes, sweeps
+from service.routes import datasets, jobs, meshes, models, ops, predict, scenes, sweeps
 
 __all__ = ["ROUTERS"]
 
-ROUTERS = tuple(module.router for module in (predict, scenes, datasets, jobs, models, ops, sweeps))
+ROUTERS = tuple(
+    module.router for module in (predict, scenes, datasets, meshes, jobs, models, ops, sweeps)
+)

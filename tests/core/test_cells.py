@@ -1,6 +1,8 @@
 """Mesh and point-cloud obstacles: their schema, PyBullet's and Coal's labels of them, the
 exact cloud contacts, the work-cell generator, and which kinds accept them."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -20,6 +22,7 @@ from deepcollide_core.geometry.obstacles import (
 )
 from deepcollide_core.kinematics import SceneKinematics
 from deepcollide_core.linkpairs import PairLayout
+from deepcollide_core.meshfiles import MESH_DIR_ENV, check_mesh
 from deepcollide_core.models.links import PROVEN_OFFSET, LinksHead
 from deepcollide_core.pipeline import run_training
 from deepcollide_core.planners.coalworld import CoalWorld
@@ -295,3 +298,28 @@ def test_a_cell_renders_with_its_cloud() -> None:
     scene = generate_cell(CELL.model_copy(update={"arrangement": "cell-points", "points": 300}))
     image = render_scene_png(scene, width=64, height=48)
     assert image.startswith(b"\x89PNG\r\n\x1a\n")
+
+
+def test_an_uploaded_stl_is_read_as_pybullet_collides_it(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    corners = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], dtype=np.float32)
+    faces = corners[[[0, 1, 2], [0, 1, 3], [0, 2, 3], [1, 2, 3]]]
+    records = np.zeros(4, dtype=[("normal", "<f4", 3), ("v", "<f4", (3, 3)), ("a", "<u2")])
+    records["v"] = faces
+    binary = b"solid-looking header".ljust(80) + np.uint32(4).tobytes() + records.tobytes()
+    upload = check_mesh(binary, "stl")
+    assert (upload.pieces, upload.vertices, upload.triangles) == (1, 12, 4)
+    monkeypatch.delenv(MESH_DIR_ENV, raising=False)
+    with pytest.raises(ValidationError, match="no mesh directory"):
+        MeshObstacle(mesh=upload.mesh_id, position=(0.6, 0, 0.3))
+    monkeypatch.setenv(MESH_DIR_ENV, str(tmp_path))
+    Registry(tmp_path / "registry").put_mesh(upload)
+    with pytest.raises(ValidationError, match="has not been uploaded"):
+        MeshObstacle(mesh=upload.mesh_id, position=(0.6, 0, 0.3))
+    monkeypatch.setenv(MESH_DIR_ENV, str(tmp_path / "registry" / "meshes"))
+    tetrahedron = MeshObstacle(mesh=upload.mesh_id, scale=0.3, position=(0.6, 0, 0.3))
+    (piece,) = object_pieces(tetrahedron)
+    np.testing.assert_allclose(
+        np.sort(piece.outer.vertices, axis=0), np.sort(corners * 0.3, axis=0)
+    )
