@@ -475,7 +475,8 @@ class TrainingRequest(StrictModel):
         later version keeps the ids (and the published models) of existing requests. The
         default model kind is hashed by name: requests that omit `model` change id when the
         default kind changes, while a request naming the paper's network with its default
-        parameters keeps the id it had when that network was the default.
+        parameters keeps the id it had when that network was the default. Every other kind is
+        hashed by name too, so equal parameters of two kinds never give one id.
         """
         data = self.model_dump(mode="json", exclude_defaults=True)
         model = data.get("model")
@@ -483,6 +484,8 @@ class TrainingRequest(StrictModel):
             data["model"] = {"kind": DEFAULT_MODEL_KIND}
         elif model == {}:  # `{"kind": "deepcollide"}` with default parameters: the old default
             del data["model"]
+        elif self.model.kind != "deepcollide":  # a kind whose `kind` field has a default is
+            model["kind"] = self.model.kind  # not dumped: without it two kinds shared an id
         canonical = to_json(data)  # pydantic's JSON, as `model_dump_json` writes it
         return "m-" + hashlib.sha256(canonical).hexdigest()[:16]
 
