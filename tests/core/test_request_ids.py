@@ -5,7 +5,7 @@ import itertools
 from deepcollide_core.spec import TrainingRequest
 
 SCENE = {"generate": {"robots": 1, "obstacles": 2, "seed": 3}}
-DATASET = {"train": 500, "test": 100, "calibration": 400, "term_positives": 0}
+DATASET: dict[str, object] = {"train": 500, "test": 100, "calibration": 400, "term_positives": 0}
 
 
 def _id(model: dict[str, object] | None, dataset: dict[str, object] | None = None) -> str:
