@@ -20,10 +20,10 @@ scan would give), on the same uniform configurations:
   Coal's point by point, the network's through `Predictor.check_segments` at 0.5), median µs;
 - each learned kind of `--kinds` trained through the pipeline on `--train` labelled rows of
   that scene: the paper's network (`deepcollide`, "net" columns) and the pair networks
-  (`deepcollide-links`, "links" columns: its object network learns the cloud): accuracy
+  (`deepcollide-links`, "links" columns: its object network learns the cloud or mesh): accuracy
   against the labeler on `--rows` fresh rows, one edge, batch 1 and batch 5 000
   (`Predictor.predict_proba`, torch threads as set); for the pair kind also TPR and TNR at
-  the certified safety level 0.995 on those rows (certified on its 4 000-row calibration
+  the certified safety level 0.995 on those rows (certified on its `CALIBRATION`-row
   split, no term top-up).
 
 Prints one table, writes benchmarks/out/clouds.json (meshes.json with `--triangles`). Timings
@@ -122,6 +122,8 @@ def _pybullet_bodies_us(
 KINDS = {"deepcollide": "net", "deepcollide-links": "links"}
 """Each learned kind and the prefix of its columns."""
 SAFETY = 0.995
+CALIBRATION = 8000
+"""Rows: enough positives to certify `SAFETY` at the cells' 11–16 % collision rates."""
 
 
 def _train(
@@ -130,7 +132,12 @@ def _train(
     request = TrainingRequest.model_validate(
         {
             "scene": scene,
-            "dataset": {"train": train, "test": 1000, "calibration": 4000, "term_positives": 0},
+            "dataset": {
+                "train": train,
+                "test": 1000,
+                "calibration": CALIBRATION,
+                "term_positives": 0,
+            },
             "model": {"kind": kind, "params": {} if epochs is None else {"epochs": epochs}},
         }
     )
