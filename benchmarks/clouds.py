@@ -174,29 +174,30 @@ SCAN_RADII = (0.3, 0.22, 0.18)
 
 
 def tessellated_ellipsoid(triangles: int, radii: tuple[float, float, float]) -> bytes:
-    """An OBJ of an ellipsoid in about `triangles` triangles: `rings` latitude rings of twice
-    as many segments, fans at the poles."""
-    rings = max(3, round(math.sqrt(triangles / 4)))
-    segments = 2 * rings
-    theta = np.linspace(0, math.pi, rings + 1)[1:-1]  # the rings between the poles
-    phi = np.linspace(0, 2 * math.pi, segments, endpoint=False)
-    t, p = np.meshgrid(theta, phi, indexing="ij")
-    ring = np.stack([np.sin(t) * np.cos(p), np.sin(t) * np.sin(p), np.cos(t)], axis=-1)
-    vertices = np.concatenate([[[0, 0, 1]], ring.reshape(-1, 3), [[0, 0, -1]]]) * radii
-    index = (np.arange(rings - 1)[:, None] * segments + np.arange(segments)[None]) + 2  # 1-based
-    following = np.roll(index, -1, axis=1)
-    faces = [np.stack([np.ones(segments, int), following[0], index[0]], axis=1)]
-    faces.append(
-        np.concatenate(
-            [
-                np.stack([index[:-1], index[1:], following[1:]], axis=-1).reshape(-1, 3),
-                np.stack([index[:-1], following[1:], following[:-1]], axis=-1).reshape(-1, 3),
-            ]
-        )
-    )
-    faces.append(np.stack([np.full(segments, len(vertices)), index[-1], following[-1]], axis=1))
+    """An OBJ of an ellipsoid in about `triangles` triangles: a cube's faces cut into an n × n
+    grid (12 n² triangles), pushed onto the surface. No vertex has more than six neighbours
+    (a latitude grid's poles would have hundreds, past what Coal's hulls take)."""
+    n = max(1, round(math.sqrt(triangles / 12)))
+    steps = np.linspace(-1.0, 1.0, n + 1)
+    u, v = (a.ravel() for a in np.meshgrid(steps, steps, indexing="ij"))
+    corner = (np.arange(n)[:, None] * (n + 1) + np.arange(n)[None]).ravel()  # cell (i, j)'s
+    quads = np.stack([corner, corner + n + 1, corner + n + 2, corner + 1], axis=1)
+    points: list[np.ndarray] = []
+    faces: list[np.ndarray] = []
+    for axis in range(3):
+        for sign in (-1.0, 1.0):
+            face = np.empty((len(u), 3))
+            face[:, axis] = sign
+            face[:, (axis + 1) % 3], face[:, (axis + 2) % 3] = sign * u, v  # outward winding
+            faces.append(quads + len(points) * len(u))
+            points.append(face)
+    cube = np.concatenate(points)
+    unique, index = np.unique(np.round(cube, 9), axis=0, return_inverse=True)
+    vertices = unique / np.linalg.norm(unique, axis=1, keepdims=True) * radii
+    quad = index.reshape(-1)[np.concatenate(faces)] + 1  # OBJ counts from 1
+    triangles_ = np.concatenate([quad[:, [0, 1, 2]], quad[:, [0, 2, 3]]])
     lines = [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in vertices]
-    lines += [f"f {a} {b} {c}" for a, b, c in np.concatenate(faces)]
+    lines += [f"f {a} {b} {c}" for a, b, c in triangles_]
     return ("\n".join(lines) + "\n").encode()
 
 
