@@ -66,7 +66,7 @@ test-fast: ## The suite without tests marked slow
 demo: install ## API + worker, train a small scene through HTTP, print predictions and metrics
 	$(PYTHON) benchmarks/demo.py
 
-bench: ## Precision, speed and planning of the default model, then the paper setting (~4 h on 2 cores)
+bench: ## Precision, speed and planning of the default model, the paper setting, work cells (~5 h on 2 cores)
 	$(PYTHON) benchmarks/precision.py --obstacles 10 25 60
 	$(PYTHON) benchmarks/latency.py --registry benchmarks/out/registry --default-run
 	$(PYTHON) benchmarks/planning.py  # precision.py's default models, from benchmarks/out/registry
@@ -74,7 +74,11 @@ bench: ## Precision, speed and planning of the default model, then the paper set
 	$(PYTHON) benchmarks/beyond.py
 	$(PYTHON) benchmarks/serving.py
 	$(PYTHON) benchmarks/edges.py  # a planner's edges and small batches, beside PyBullet
-	$(PYTHON) benchmarks/clouds.py --points 1000 10000 100000 --train 5000 --epochs 20 --rows 1000
+	$(PYTHON) benchmarks/precision.py --seeds 0 --arrangement cell  # work cells: meshes
+	$(PYTHON) benchmarks/precision.py --seeds 0 --arrangement cell-points  # and their points
+	$(PYTHON) benchmarks/planning.py --arrangement cell --seeds 0 --queries 10 --budget 2
+	$(PYTHON) benchmarks/clouds.py --triangles 1000 10000 100000 --train 5000 --epochs 20 --rows 1000
+	$(PYTHON) benchmarks/clouds.py --points 1000 10000 100000 --train 5000 --epochs 20 --rows 1000 --calibration 16000
 	$(PYTHON) benchmarks/report.py  # docs/PERFORMANCE.md's tables from benchmarks/out/*.json
 
 figures: ## Regenerate docs/figures/scene.png (the paper's seed-0 21-DoF scene) and cell.png (TinyRenderer)

@@ -13,8 +13,9 @@ scan would give), on the same uniform configurations:
   `--bodies-max` points, on the first `--bodies-rows` rows (for meshes the labeler is PyBullet);
 - Coal (a sphere per point in the obstacles' AABB tree, or the mesh's convex piece,
   `planners.coalworld`);
-- the sphere checker (`spheres` kind: each point a sphere obstacle), up to `--spheres-max`
-  points: µs per configuration and the collisions it misses (none: it is conservative);
+- the sphere checker (`spheres` kind: each point a sphere obstacle, each convex piece of a
+  mesh its bounding box), up to `--spheres-max` points: µs per configuration and the
+  collisions it misses (none: it is conservative);
 - one planner edge each (`--edges` 1.5 rad edges from free configurations, as
   benchmarks/edges.py draws them, checked every 0.05 rad with early exit: PyBullet's and
   Coal's point by point, the network's through `Predictor.check_segments` at 0.5), median µs;
@@ -23,7 +24,7 @@ scan would give), on the same uniform configurations:
   (`deepcollide-links`, "links" columns: its object network learns the cloud or mesh): accuracy
   against the labeler on `--rows` fresh rows, one edge, batch 1 and batch 5 000
   (`Predictor.predict_proba`, torch threads as set); for the pair kind also TPR and TNR at
-  the certified safety level 0.995 on those rows (certified on its `CALIBRATION`-row
+  the certified safety level 0.995 on those rows (certified on its `--calibration`-row
   split, no term top-up).
 
 Prints one table, writes benchmarks/out/clouds.json (meshes.json with `--triangles`). Timings
@@ -123,22 +124,26 @@ KINDS = {"deepcollide": "net", "deepcollide-links": "links"}
 """Each learned kind and the prefix of its columns."""
 SAFETY = 0.995
 CALIBRATION = 8000
-"""Rows: enough positives to certify `SAFETY` at the cells' 11–16 % collision rates."""
+"""Rows (`--calibration`): enough positives to certify `SAFETY` on the mesh cell (21 %
+colliding); the cloud cell, 8 % colliding, needs about 12 000."""
 
 
 def _train(
-    scene: dict[str, Any], kind: str, train: int, epochs: int | None, registry: Registry
+    scene: dict[str, Any], kind: str, args: argparse.Namespace, registry: Registry
 ) -> Predictor:
     request = TrainingRequest.model_validate(
         {
             "scene": scene,
             "dataset": {
-                "train": train,
+                "train": args.train,
                 "test": 1000,
-                "calibration": CALIBRATION,
+                "calibration": args.calibration,
                 "term_positives": 0,
             },
-            "model": {"kind": kind, "params": {} if epochs is None else {"epochs": epochs}},
+            "model": {
+                "kind": kind,
+                "params": {} if args.epochs is None else {"epochs": args.epochs},
+            },
         }
     )
     return Predictor.load(registry, run_training(request, registry))
@@ -250,7 +255,7 @@ def measure(
     row["coal_agreement"] = coal_agrees
     coal_edges = CoalEdges(coal, RESOLUTION)
     row["coal_edge_us"] = _median_us(lambda e: coal_edges.first_collision(e[0], e[1]), edges)
-    if size <= args.spheres_max:
+    if args.triangles or size <= args.spheres_max:  # a mesh is a box per piece at any size
         checker = SphereChecker.for_scene(scene)
         with torch.inference_mode():
             tensor = torch.as_tensor(q)
@@ -260,9 +265,7 @@ def measure(
         row["spheres_tnr"] = float((~called & ~truth).sum() / max((~truth).sum(), 1))
     predictors = {}
     for kind in args.kinds:
-        predictor = predictors[KINDS[kind]] = _train(
-            request_scene, kind, args.train, args.epochs, registry
-        )
+        predictor = predictors[KINDS[kind]] = _train(request_scene, kind, args, registry)
         row.update(_model_columns(predictor, KINDS[kind], q, truth, edges))
     return row, predictors, q
 
@@ -373,6 +376,7 @@ def main() -> None:
     parser.add_argument("--spheres-max", type=int, default=10_000)
     parser.add_argument("--train", type=int, default=30_000, help="default: the paper's")
     parser.add_argument("--epochs", type=int, default=None, help="default: the recipe's")
+    parser.add_argument("--calibration", type=int, default=CALIBRATION)
     parser.add_argument("--kinds", nargs="+", choices=list(KINDS), default=list(KINDS))
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as directory:
