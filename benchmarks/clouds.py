@@ -33,6 +33,7 @@ are single runs on a shared machine: run alone and quote ratios measured in the 
     python benchmarks/clouds.py --points 1000 10000 100000 --train 5000 --epochs 20 --rows 1000
     python benchmarks/clouds.py --points 4096        # the paper's 30 000 labels, default recipes
     python benchmarks/clouds.py --triangles 1000 10000 100000 --train 5000 --epochs 20 --rows 1000
+    python benchmarks/clouds.py --plot   # docs/figures/clouds-meshes-scaling.png from the JSONs
 """
 
 from __future__ import annotations
@@ -331,8 +332,8 @@ SERIES = [
     ("labeler_us", "PyBullet (meshes) / our exact contacts (clouds)"),
     ("coal_us", "Coal"),
     ("spheres_us", "spheres (conservative)"),
-    ("net_batch5000_us", "paper's network"),
-    ("links_batch5000_us", "pair networks (deepcollide-links)"),
+    ("net_batch5000_us", "paper's network, batch 5 000"),
+    ("links_batch5000_us", "pair networks (deepcollide-links), batch 5 000"),
 ]
 
 
@@ -346,15 +347,18 @@ def plot_scaling() -> None:
     ]
     figure, axes = plt.subplots(1, len(families), figsize=(5.2 * len(families), 3.8), squeeze=False)
     for axis, (key, rows) in zip(axes[0], families, strict=True):
-        for column, label in SERIES:
+        for index, (column, label) in enumerate(SERIES):
             points = [(row[key], row[column]) for row in rows if column in row]
-            if points:
-                axis.plot(*zip(*points, strict=True), marker="o", label=label)
+            if points:  # one colour per checker in every panel
+                axis.plot(*zip(*points, strict=True), marker="o", color=f"C{index}", label=label)
         axis.set_xscale("log")
         axis.set_yscale("log")
-        axis.set_xlabel(f"{key} (cell of 2 iiwas, seed 0)")
-        axis.set_ylabel("µs per configuration (batch 5 000 for the models)")
-    axes[0][-1].legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=8)
+        axis.set_xlabel(f"{key} of one object (2 iiwas, seed 0)")
+        axis.set_ylabel("µs per configuration")
+    handles = {h.get_label(): h for axis in axes[0] for h in axis.get_lines()}
+    axes[0][-1].legend(
+        handles.values(), handles.keys(), loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=8
+    )
     figure.tight_layout()
     FIGURE.parent.mkdir(parents=True, exist_ok=True)
     figure.savefig(FIGURE, dpi=120)
@@ -378,7 +382,11 @@ def main() -> None:
     parser.add_argument("--epochs", type=int, default=None, help="default: the recipe's")
     parser.add_argument("--calibration", type=int, default=CALIBRATION)
     parser.add_argument("--kinds", nargs="+", choices=list(KINDS), default=list(KINDS))
+    parser.add_argument("--plot", action="store_true", help="only redraw the figure from the JSON")
     args = parser.parse_args()
+    if args.plot:
+        plot_scaling()
+        return
     with tempfile.TemporaryDirectory() as directory:
         registry = Registry(Path(directory))
         use_mesh_dir(registry.meshes_dir)

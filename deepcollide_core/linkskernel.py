@@ -35,6 +35,7 @@ except ImportError:  # pragma: no cover - numba is a declared dependency
 
 __all__ = [
     "CHUNK_ROWS",
+    "KINDS",
     "NET_ROWS",
     "PARALLEL_MIN_ROWS",
     "KernelNet",

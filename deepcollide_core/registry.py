@@ -56,6 +56,7 @@ __all__ = [
     "DATASET_INFO",
     "DATASET_LABELS",
     "MANIFEST_FILE",
+    "MESH_ID",
     "MODEL_ID",
     "SCENE_ID",
     "STALE_TMP_SECONDS",

@@ -27,13 +27,13 @@ from rq.exceptions import DuplicateJobError
 from rq.job import Job
 
 from deepcollide_core.dataset import Dataset
+from deepcollide_core.meshfiles import use_mesh_dir
 from deepcollide_core.progress import STAGE_SPANS, JobMeta, Stage
 from deepcollide_core.spec import TrainingRequest
 from worker.settings import WorkerSettings, chunk_queue_name, is_gpu_queue
 
 if TYPE_CHECKING:  # they import torch or pybullet, which stay out of the parent (see above)
     from deepcollide_core.labeling import ChunkSpec
-    from deepcollide_core.meshfiles import use_mesh_dir
     from deepcollide_core.registry import Registry
 
 

@@ -25,7 +25,7 @@ CORE = ROOT / "deepcollide_core"
 CORE_LAYERS: list[set[str]] = [
     {"errors", "types", "segments"},
     {"rotations"},
-    {"urdf", "scene", "kinematics", "progress", "geometry"},
+    {"urdf", "scene", "kinematics", "progress", "geometry", "meshfiles"},
     {"cells", "spec", "manifest", "decision"},
     {
         "simulation",
@@ -58,6 +58,7 @@ WORKER_LAZY_IMPORTS = {
 """What `worker/` may import inside its job functions: they pull in torch or pybullet."""
 TORCH_FREE = {
     "deepcollide_core.labeling": "spawned labeling processes import it",
+    "deepcollide_core.meshfiles": "the worker parent imports it",
     "deepcollide_core.progress": "the worker parent imports it",
     "deepcollide_core.spec": "the worker parent imports it",
     "deepcollide_core.sweep": "sweeps are defined and expanded without torch",

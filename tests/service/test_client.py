@@ -21,6 +21,7 @@ from service.client import ApiError, DeepCollideClient, JobFailed
 from tests.helpers import (
     API_KEY,
     DEAD_REDIS_URL,
+    TETRAHEDRON,
     TinyModel,
     flushed_database,
     free_port,
@@ -114,11 +115,10 @@ def test_reads_and_errors(dc: DeepCollideClient, registry_root: TinyModel) -> No
         dc.predict(model_id, np.zeros((2, 6)))
     assert invalid.value.status_code == 422
     assert "(n, 7)" in invalid.value.detail[0]["msg"]
-    tetrahedron = b"v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 2 3\nf 1 2 4\nf 1 3 4\nf 2 3 4\n"
-    mesh = dc.upload_mesh(tetrahedron)
+    mesh = dc.upload_mesh(TETRAHEDRON)
     assert mesh["mesh"].startswith("m-") and (mesh["pieces"], mesh["triangles"]) == (1, 4)
     with pytest.raises(ApiError) as flat:
-        dc.upload_mesh(tetrahedron.replace(b"v 0 0 1", b"v 1 1 0"))
+        dc.upload_mesh(TETRAHEDRON.replace(b"v 0 0 1", b"v 1 1 0"))
     assert flat.value.status_code == 422 and "no volume" in flat.value.detail[0]["msg"]
 
 

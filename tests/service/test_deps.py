@@ -10,6 +10,7 @@ import pytest
 
 from tests.helpers import (
     API_KEY,
+    TETRAHEDRON,
     TinyModel,
     serve,
     settings_for,
@@ -32,6 +33,10 @@ def test_mutating_endpoints_need_the_api_key(
             assert (
                 client.delete(f"/models/{tiny_model.model_id}", headers=headers).status_code == 401
             )
+            assert client.post("/meshes", content=TETRAHEDRON, headers=headers).status_code == 401
+        stored = client.post("/meshes", content=TETRAHEDRON, headers={"X-API-Key": API_KEY})
+        assert stored.status_code == 201
+        assert client.get(f"/meshes/{stored.json()['mesh']}").status_code == 200
         assert client.get("/models").status_code == 200  # reads stay open
         assert client.get(f"/models/{tiny_model.model_id}").status_code == 200
         deleted = client.delete(f"/models/{tiny_model.model_id}", headers={"X-API-Key": API_KEY})
