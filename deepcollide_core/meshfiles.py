@@ -1,5 +1,5 @@
 """Meshes a user uploads (`POST /meshes`): a scan, a CAD export, a bin that pybullet_data does
-not ship. A scene names one by its id (`"mesh": "m-…"`, the content hash) wherever it could
+not ship. A scene names one by its id (`"mesh": "mesh-…"`, the content hash) wherever it could
 name a pybullet_data mesh, and it collides as PyBullet collides any mesh file (one convex hull
 per OBJ group, `scene.MeshObstacle`).
 
@@ -40,7 +40,7 @@ __all__ = [
 
 MeshFormat = Literal["obj", "stl"]
 MESH_FORMATS: tuple[MeshFormat, ...] = ("obj", "stl")
-MESH_ID_PATTERN = r"^m-[0-9a-f]{16}$"
+MESH_ID_PATTERN = r"^mesh-[0-9a-f]{16}$"
 MAX_MESH_BYTES = 32 * 1024 * 1024
 """An OBJ of `MAX_MESH_TRIANGLES` triangles is about 10 MB; STL's 50 bytes a triangle fit too."""
 MAX_MESH_TRIANGLES = 200_000
@@ -64,7 +64,7 @@ class MeshUpload:
     @property
     def mesh_id(self) -> str:
         """Content hash of the format and the bytes: the same file is the same mesh."""
-        return "m-" + hashlib.sha256(self.format.encode() + b"\0" + self.data).hexdigest()[:16]
+        return "mesh-" + hashlib.sha256(self.format.encode() + b"\0" + self.data).hexdigest()[:16]
 
     def info(self) -> dict[str, Any]:
         return {

@@ -118,7 +118,7 @@ class DeepCollideClient(Closing):
         return result
 
     def upload_mesh(self, data: bytes, format: str = "obj") -> dict[str, Any]:
-        """Store a mesh file (`.obj` or `.stl` bytes): `{"mesh": "m-…", "triangles", ...}`,
+        """Store a mesh file (`.obj` or `.stl` bytes): `{"mesh": "mesh-…", "triangles", ...}`,
         the id a scene's `{"shape": "mesh", "mesh": ...}` names."""
         result: dict[str, Any] = self._json(
             "POST", "/meshes", params={"format": format}, content=data

@@ -3,7 +3,7 @@
 The body is the file itself (`.obj` or `.stl`, `?format=` says which). It is read as PyBullet
 will collide it before anything is stored (`meshfiles.check_mesh`), so a refused file leaves
 the registry as it was; the answer's `mesh` id goes where a scene names a mesh
-(`{"shape": "mesh", "mesh": "m-…", ...}`).
+(`{"shape": "mesh", "mesh": "mesh-…", ...}`).
 """
 
 from __future__ import annotations

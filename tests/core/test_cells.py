@@ -1,6 +1,7 @@
 """Mesh and point-cloud obstacles: their schema, PyBullet's and Coal's labels of them, the
 exact cloud contacts, the work-cell generator, and which kinds accept them."""
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +16,7 @@ from deepcollide_core.clouds import CloudDistances, point_triangle_distance
 from deepcollide_core.fastlinks import FastLinks
 from deepcollide_core.geometry.links import link_geometries
 from deepcollide_core.geometry.obstacles import (
+    PART_SIZE,
     bounding_boxes,
     covering_spheres,
     object_pieces,
@@ -189,7 +191,10 @@ def test_an_objects_parts_hold_all_of_it_as_it_collides(arrangement: str) -> Non
     for obstacle in scene.obstacles:
         assert isinstance(obstacle, MeshObstacle | PointsObstacle)
         centres, radii = covering_spheres(obstacle)
-        assert 1 < len(radii) < 400
+        inflation = obstacle.radius if isinstance(obstacle, PointsObstacle) else 0.0
+        # Parts about PART_SIZE across (a cell's or a split's half diagonal at most): the
+        # broadphase's selectivity rests on it, not on one sphere round the whole object.
+        assert len(radii) > 1 and (radii <= PART_SIZE * math.sqrt(3) / 2 + inflation).all()
         if isinstance(obstacle, PointsObstacle):
             points = np.asarray(obstacle.points)
             reach = np.full(len(points), obstacle.radius)

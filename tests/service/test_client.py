@@ -116,7 +116,7 @@ def test_reads_and_errors(dc: DeepCollideClient, registry_root: TinyModel) -> No
     assert invalid.value.status_code == 422
     assert "(n, 7)" in invalid.value.detail[0]["msg"]
     mesh = dc.upload_mesh(TETRAHEDRON)
-    assert mesh["mesh"].startswith("m-") and (mesh["pieces"], mesh["triangles"]) == (1, 4)
+    assert mesh["mesh"].startswith("mesh-") and (mesh["pieces"], mesh["triangles"]) == (1, 4)
     with pytest.raises(ApiError) as flat:
         dc.upload_mesh(TETRAHEDRON.replace(b"v 0 0 1", b"v 1 1 0"))
     assert flat.value.status_code == 422 and "no volume" in flat.value.detail[0]["msg"]

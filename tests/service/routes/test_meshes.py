@@ -51,12 +51,12 @@ def test_an_uploaded_mesh_is_stored_once_and_trains_a_scene_like_its_source(
         created = client.post("/meshes", content=_tray_bytes())
         assert created.status_code == 201, created.text
         info = created.json()
-        assert info["mesh"].startswith("m-") and info["format"] == "obj"
+        assert info["mesh"].startswith("mesh-") and info["format"] == "obj"
         assert info["pieces"] > 1 and info["triangles"] > 50 and info["bytes"] > 1000  # 6 groups
         again = client.post("/meshes?format=obj", content=_tray_bytes())
         assert again.json() == info  # same bytes, same id, nothing new
         assert client.get(f"/meshes/{info['mesh']}").json() == info
-        assert client.get("/meshes/m-0123456789abcdef").status_code == 404
+        assert client.get("/meshes/mesh-0123456789abcdef").status_code == 404
 
         answers = {}
         for name in (info["mesh"], TRAY):
@@ -75,7 +75,7 @@ def test_an_uploaded_mesh_is_stored_once_and_trains_a_scene_like_its_source(
         ]
         assert rates[0] == rates[1] > 0  # the upload collides exactly as its source file
 
-        unknown = client.post("/scenes", json={**request, "scene": _scene("m-0123456789abcdef")})
+        unknown = client.post("/scenes", json={**request, "scene": _scene("mesh-0123456789abcdef")})
         messages = [item["msg"] for item in detail_of(unknown)]
         assert any("has not been uploaded" in message for message in messages), messages
 
