@@ -169,6 +169,12 @@ def plan(
     for name, end in ends.items():  # OMPL sleeps until its deadline on an invalid goal, and a
         if not si.isValid(end):  # CPU-time deadline never comes while it sleeps: ask first
             return PlanResult(None, f"Invalid {name}", time.process_time() - began)
+    if planner == "AORRTC" and si.checkMotion(ends["start"], ends["goal"]):
+        # AORRTC (ompl 2.0.1; ompl/ompl#1420) misbuilds the path of its first straight-edge
+        # check as goal -> ... -> goal, simplifies it to length 0 and answers "Invalid goal"
+        # whenever the start-goal edge is free. That edge is the shortest path: answer it.
+        path = np.stack([start, goal]).astype(np.float64)
+        return PlanResult(path, _EXACT_SOLUTION, time.process_time() - began)
     setup = og.SimpleSetup(si)
     setup.setStartAndGoalStates(ends["start"], ends["goal"])
     chosen = PLANNERS[planner](si)
@@ -179,7 +185,7 @@ def plan(
     status = setup.solve(limit)
     path = None
     # AORRTC (ompl 2.0.1) may answer "Invalid goal" with a two-state path of length 0 as its
-    # "exact" solution (seen on work cells, for every checker): only OMPL's word counts.
+    # "exact" solution (the bug above): only OMPL's word counts.
     if status.asString() == _EXACT_SOLUTION and setup.haveExactSolutionPath():
         if simplify:
             setup.simplifySolution(limit)

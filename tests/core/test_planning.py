@@ -14,6 +14,7 @@ if os.environ.get("CI") != "true":  # CI installs the extra (ompl, coal): there 
     pytest.importorskip("coal")
 
 from deepcollide_core.planners import (
+    DEFAULT_RANGE,
     PLANNERS,
     PyBulletEdges,
     dense_points,
@@ -65,6 +66,22 @@ def test_a_planned_path_is_checked_free_and_joins_start_to_goal(
     assert result.length is not None and result.length >= np.linalg.norm(goal - start)
     assert si.getMotionValidator().motions > 0 and result.seconds > 0
     assert not recheck(result.path, world, 0.05).collision.any()  # the points it checked
+
+
+def test_aorrtc_answers_a_query_whose_straight_edge_is_free(world: CollisionWorld) -> None:
+    """ompl 2.0.1's AORRTC answers such a query (most work-cell queries) "Invalid goal" with a
+    zero-length path (ompl/ompl#1420): `plan` answers the straight edge, the shortest path."""
+    rng = np.random.default_rng(3)
+    checker = PyBulletEdges(world)
+    start, goal = next(
+        (a, b)
+        for a, b in rng.uniform(world.lower, world.upper, (500, 2, world.dof))
+        if np.linalg.norm(b - a) > 2 * DEFAULT_RANGE and checker.first_collision(a, b) is None
+    )
+    result = plan(space_information(checker), start, goal, planner="AORRTC", budget=1.0)
+    assert result.status == "Exact solution" and result.path is not None
+    np.testing.assert_allclose(result.path, np.stack([start, goal]))
+    assert result.length == pytest.approx(np.linalg.norm(goal - start))
 
 
 @pytest.mark.parametrize("end", ["start", "goal"])
