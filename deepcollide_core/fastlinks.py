@@ -311,18 +311,20 @@ class FastLinks(nn.Module):
     def _objects(
         self, found: Candidates, rot: torch.Tensor, pos: torch.Tensor, links: int
     ) -> _Settled:
-        """The link–object (mesh or cloud) candidates: no coverings bound them (−∞, +∞), so
-        the network answers each one outside the configurations proved colliding."""
+        """The link–object (mesh or cloud) candidates: the outer coverings against the
+        object's parts prove some free (`SphereBounds.objects`); none is proved colliding."""
         layout = self.layout
         row, g, o = found.object_row, found.object_link, found.object_obstacle
         flat = row * links + g
-        unbounded = torch.full(row.shape, torch.inf, device=rot.device)
-        bounds = None if self.bounds is None else (-unbounded, unbounded)
+        r, p = rot.index_select(0, flat), pos.index_select(0, flat)
+        bounds = (
+            None if self.bounds is None else self.bounds.objects(r, p, self.types[g], layout, g, o)
+        )
 
         def network(at: torch.Tensor | None) -> torch.Tensor:
             if self.object is None:  # no object in the scene: there are no such pairs
                 return torch.zeros(0, device=rot.device)
-            rr, pp, gg, oo = _picked(at, rot.index_select(0, flat), pos.index_select(0, flat), g, o)
+            rr, pp, gg, oo = _picked(at, r, p, g, o)
             points = torch.matmul(self.keypoints.index_select(0, gg), rr.transpose(1, 2))
             centre = layout.obstacle_position.index_select(0, oo)
             local = torch.matmul(points + (pp - centre)[:, None], layout.obstacle_rotation[oo])
@@ -510,6 +512,9 @@ def kernel_tables(fast: FastLinks) -> linkskernel.KernelTables:
         object_pairs=i64(layout.object_pairs),
         part_centre=f64(layout.part_centre),
         part_radius=f64(layout.part_radius),
+        part_box_rotation=f64(layout.part_box_rotation),
+        part_box_centre=f64(layout.part_box_centre),
+        part_box_half=f64(layout.part_box_half),
         flat_pairs=_flat_pairs(layout),
         flat_reach2=np.concatenate(
             [

@@ -11,7 +11,7 @@ centre of its bounding box and the two extremes along each principal axis) that 
 networks read the link's pose from. `PairLayout` holds a scene's links and obstacles as tensors
 and finds the candidate pairs of a batch of link frames (`candidates`). A mesh or a point cloud
 is an "object": a frame of its own (`geometry.obstacles.object_frame`) and, for the broadphase,
-a few dozen covering spheres ("parts", `geometry.obstacles.covering_spheres`), whatever its
+a few dozen parts (`geometry.obstacles.covering_parts`: a sphere and a box each), whatever its
 triangles or points: a link is a candidate of an object while its sphere nears one of them.
 
 Global link indices run robot-major with each robot's base link first, then PyBullet's link
@@ -33,7 +33,7 @@ from torch import nn
 
 from deepcollide_core.errors import InvalidInput
 from deepcollide_core.geometry.links import link_geometries
-from deepcollide_core.geometry.obstacles import covering_spheres, object_frame
+from deepcollide_core.geometry.obstacles import ObjectParts, covering_parts, object_frame
 from deepcollide_core.geometry.reach import static_reach
 from deepcollide_core.kinematics import SceneKinematics
 from deepcollide_core.rotations import rotation_from_quaternion
@@ -208,6 +208,12 @@ class PairLayout(nn.Module):
     part_reach: torch.Tensor
     part_centre: torch.Tensor
     part_radius: torch.Tensor
+    part_box_rotation: torch.Tensor
+    part_box_centre: torch.Tensor
+    part_box_half: torch.Tensor
+    object_pair_of: torch.Tensor
+    pair_part_start: torch.Tensor
+    pair_part_count: torch.Tensor
     link_pairs: torch.Tensor
     link_reach: torch.Tensor
     base_rotation: torch.Tensor
@@ -330,19 +336,25 @@ class PairLayout(nn.Module):
         anchors: np.ndarray,
         reaches: np.ndarray,
     ) -> None:
-        """The objects' parts (`part_centre`, `part_radius`) and the link–part pairs that can
-        ever meet (`part_pairs`: link, part, index of its link–object pair in `object_pairs`),
-        each with the distance of centres below which it is a candidate (`part_reach`)."""
-        centres, radii, owner = [], [], []
+        """The objects' parts (`part_centre`, `part_radius`; their boxes `part_box_*`) and the
+        link–part pairs that can ever meet (`part_pairs`: link, part, index of its link–object
+        pair in `object_pairs`), each with the distance of centres below which it is a
+        candidate (`part_reach`). Each link–object pair's link–part pairs are contiguous:
+        `pair_part_start`, `pair_part_count`; `object_pair_of` (G, O) is a pair's index, −1
+        where a link never meets the object."""
+        covers: list[ObjectParts] = []
+        owner: list[int] = []
         for o, obstacle in enumerate(obstacles):
             if kind[o] == "object":
                 assert isinstance(obstacle, MeshObstacle | PointsObstacle)
-                c, r = covering_spheres(obstacle)
-                centres.append(c)
-                radii.append(r)
-                owner += [o] * len(r)
-        centre = np.concatenate(centres) if centres else np.zeros((0, 3))
-        radius = np.concatenate(radii) if radii else np.zeros(0)
+                covers.append(covering_parts(obstacle))
+                owner += [o] * len(covers[-1].radii)
+
+        def stacked(field: str, shape: tuple[int, ...]) -> np.ndarray:
+            arrays = [getattr(cover, field) for cover in covers]
+            return np.concatenate(arrays) if arrays else np.zeros((0, *shape))
+
+        centre, radius = stacked("centres", (3,)), stacked("radii", ())
         object_pairs: dict[tuple[int, int], int] = {}
         parts, reach = [], []
         for g in range(self.num_links):
@@ -354,12 +366,46 @@ class PairLayout(nn.Module):
                 pair = object_pairs.setdefault((g, owner[part]), len(object_pairs))
                 parts.append((g, part, pair))
                 reach.append(link_radius + radius[part] + BROADPHASE_MARGIN)
+        pair_of = np.full((self.num_links, self.num_obstacles), -1, dtype=np.int64)
+        for (g, o), pair in object_pairs.items():
+            pair_of[g, o] = pair
+        owners = np.array([pair for _, _, pair in parts], dtype=np.int64)
+        count = np.bincount(owners, minlength=len(object_pairs))
+        assert (np.diff(owners) >= 0).all()  # a pair's parts are contiguous (g-major loop)
         f32 = torch.float32
         self._constant("object_pairs", torch.tensor(list(object_pairs)).long().reshape(-1, 2))
         self._constant("part_pairs", torch.tensor(parts, dtype=torch.long).reshape(-1, 3))
         self._constant("part_reach", torch.tensor(reach, dtype=f32))
         self._constant("part_centre", torch.tensor(centre, dtype=f32).reshape(-1, 3))
         self._constant("part_radius", torch.tensor(radius, dtype=f32))
+        rotation = stacked("rotations", (3, 3))
+        self._constant("part_box_rotation", torch.tensor(rotation, dtype=f32).reshape(-1, 3, 3))
+        box_centre = stacked("box_centres", (3,))
+        self._constant("part_box_centre", torch.tensor(box_centre, dtype=f32).reshape(-1, 3))
+        half = stacked("half_extents", (3,))
+        self._constant("part_box_half", torch.tensor(half, dtype=f32).reshape(-1, 3))
+        self._constant("object_pair_of", torch.from_numpy(pair_of))
+        self._constant("pair_part_start", torch.from_numpy(np.cumsum(count) - count))
+        self._constant("pair_part_count", torch.from_numpy(count))
+
+    def near_parts(
+        self, centre: torch.Tensor, link: torch.Tensor, obstacle: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(pair, part): for link–object pairs whose link sphere is centred at `centre` (m, 3),
+        global `link` (m,) and `obstacle` (m,), each of the object's parts near the link's
+        sphere (the broadphase's test, `_object_candidates`): its pair's position in the m
+        and its index in `part_*`."""
+        index = self.object_pair_of[link, obstacle]
+        count = torch.where(index >= 0, self.pair_part_count[index.clamp(min=0)], 0)
+        pair = torch.repeat_interleave(torch.arange(len(index), device=index.device), count)
+        first = torch.cumsum(count, 0) - count  # each pair's first entry among the expanded
+        entry = self.pair_part_start[index.clamp(min=0)][pair] + (
+            torch.arange(len(pair), device=index.device) - first[pair]
+        )
+        part = self.part_pairs[entry, 1]
+        gap = centre[pair] - self.part_centre.to(centre.dtype)[part]
+        near = (gap * gap).sum(dim=1) < self.part_reach.to(centre.dtype)[entry] ** 2
+        return pair[near], part[near]
 
     def _constant(self, name: str, value: torch.Tensor) -> None:
         """A buffer that moves with the module but is not saved: it derives from the config."""

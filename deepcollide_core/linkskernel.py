@@ -74,8 +74,11 @@ class KernelTables(NamedTuple):
     link_pairs: np.ndarray  # (Pl, 2) int64: (global link, global link)
     link_reach2: np.ndarray
     object_pairs: np.ndarray  # (Po, 2) int64: (global link, obstacle): meshes and clouds
-    part_centre: np.ndarray  # (S, 3) the objects' covering spheres (linkpairs: parts)
+    part_centre: np.ndarray  # (S, 3) the objects' parts' spheres (linkpairs)
     part_radius: np.ndarray  # (S,)
+    part_box_rotation: np.ndarray  # (S, 3, 3) the parts' boxes, box → world
+    part_box_centre: np.ndarray  # (S, 3)
+    part_box_half: np.ndarray  # (S, 3)
     flat_pairs: np.ndarray  # (P, 4) int64, every pair above: kind (0 box, 1 sphere, 2 link,
     # 3 object), index in its kind, global link, the other end in [links (G); obstacles (O);
     # parts (S)]: an object pair has an entry per part that can meet its link
@@ -295,6 +298,26 @@ def _bounds(
 
 
 @_jit
+def _part_bound(
+    frame: np.ndarray, ta: int, part: int, t: KernelTables, scratch: np.ndarray
+) -> float:
+    """A link's outer covering's distance to one part of an object: the larger of its box's
+    and its sphere's, as `models.midphase.SphereBounds.objects`."""
+    count = t.outer_centres.shape[1]
+    spheres = scratch[0, :count]
+    _place(frame, t.outer_centres[ta], spheres)
+    box, ball = np.inf, np.inf
+    for k in range(count):
+        r = t.outer_radii[ta, k]
+        gap = _box_gap(
+            spheres[k], t.part_box_rotation[part], t.part_box_centre[part], t.part_box_half[part]
+        )
+        box = min(box, gap - r)
+        ball = min(ball, _distance(spheres[k], t.part_centre[part]) - r - t.part_radius[part])
+    return max(box, ball)
+
+
+@_jit
 def _fourier(values: np.ndarray, frequencies: np.ndarray, out: np.ndarray, start: int) -> int:
     """Write [x, sin(f·x) for x, f, cos(f·x) for x, f] of `values` (d,) into out[start:]."""
     d, f = values.shape[0], frequencies.shape[0]
@@ -480,6 +503,7 @@ class _Workspace(NamedTuple):
     h2: np.ndarray
     values: np.ndarray  # (NET_ROWS,) float32
     seen: np.ndarray  # (Po,) int64: the `visit` an object pair was last listed in
+    object_lb: np.ndarray  # (Po,): an object pair's lb over its near parts, this visit
     visit: np.ndarray  # (1,) int64: configurations settled so far, this one included
 
 
@@ -519,6 +543,7 @@ def _workspace(t: KernelTables, nets: KernelNets) -> _Workspace:
         np.empty((NET_ROWS, hidden), dtype=np.float32),
         np.empty(NET_ROWS, dtype=np.float32),
         np.zeros(t.object_pairs.shape[0], dtype=np.int64),
+        np.empty(t.object_pairs.shape[0]),
         np.zeros(1, dtype=np.int64),
     )
 
@@ -662,8 +687,9 @@ def _settle(
         if gap2 >= t.flat_reach2[r]:
             continue
         kind, p = t.flat_pairs[r, 0], t.flat_pairs[r, 1]
-        if kind == 3 and w.seen[p] == w.visit[0]:
-            continue  # this object pair is listed already: another of its parts is near
+        listed = kind == 3 and w.seen[p] == w.visit[0]  # another of its parts is near
+        if listed and not t.has_bounds:
+            continue
         margin = _pair_margin(t, kind, p)
         g, other = first, second if kind == 2 else second - links
         ub = np.inf
@@ -681,7 +707,14 @@ def _settle(
             near -= t.outer_reach[g] + (t.outer_reach[other] if kind == 2 else 0.0)
             if near - margin > relevant:
                 continue
-            if kind != 3:  # no coverings settle an object pair: its network answers
+            if kind == 3:  # its lb: over its near parts, folded after the loop
+                part = other - t.obstacle_position.shape[0]
+                bound = _part_bound(frames[g], types[g], part, t, w.spheres)
+                if listed:
+                    w.object_lb[p] = min(w.object_lb[p], bound)
+                    continue
+                w.object_lb[p] = bound
+            else:
                 type_b = types[other] if kind == 2 else 0
                 frame_b = frames[other] if kind == 2 else frames[g]
                 lb, ub = _bounds(
@@ -712,7 +745,11 @@ def _settle(
         count += 1
     for r in range(count):
         kind, p = w.pair_kind[r], w.pair_index[r]
-        if proven:  # a configuration proved colliding asks no network: its pairs answer ub
+        if kind == 3 and t.has_bounds and w.object_lb[p] > 0.0:  # its parts prove it free
+            lowest[owner] = min(
+                lowest[owner], w.object_lb[p] + proven_offset - _pair_margin(t, kind, p)
+            )
+        elif proven:  # a configuration proved colliding asks no network: its pairs answer ub
             lowest[owner] = min(lowest[owner], w.pair_ub[r] - _pair_margin(t, kind, p))
         else:
             _queue(t, nets, w, kind, p, owner, lowest)

@@ -30,9 +30,10 @@ from deepcollide_core.scene import (
 __all__ = [
     "BoundingBox",
     "ObjectFrame",
+    "ObjectParts",
     "PART_SIZE",
     "bounding_boxes",
-    "covering_spheres",
+    "covering_parts",
     "object_frame",
     "object_pieces",
     "obstacle_size",
@@ -80,7 +81,7 @@ def obstacle_size(obstacle: Obstacle) -> float:
 
 
 PART_SIZE = 0.25
-"""Metres: about how far across each of an object's covering spheres is (`covering_spheres`)."""
+"""Metres: about how far across each of an object's parts is (`covering_parts`)."""
 
 
 @dataclass(frozen=True)
@@ -136,35 +137,56 @@ def object_frame(obstacle: MeshObstacle | PointsObstacle, index: int) -> ObjectF
     return ObjectFrame(rotation, origin, bound, f"{obstacle.source} x{obstacle.scale:g}")
 
 
-def covering_spheres(
-    obstacle: MeshObstacle | PointsObstacle, size: float = PART_SIZE
-) -> tuple[np.ndarray, np.ndarray]:
-    """Spheres (centres (S, 3), radii (S,), world frame) whose union holds the obstacle as it
-    collides (margin or point radius included), each about `size` across: what the pair
-    kind's broadphase tests a link against, so that a link by a table's leg is no candidate
-    of its far edge. A mesh: a grid over each convex piece's bounding box, keeping the cells
-    whose sphere meets the piece; a cloud: its points split at the median of their longest
-    side until a part is `size` across, a sphere per part."""
+@dataclass(frozen=True)
+class ObjectParts:
+    """An object's parts (world frame), each about `PART_SIZE` across, holding it as it
+    collides (margin or point radius included): a sphere per part (`centres` (S, 3), `radii`
+    (S,)), what the pair kind's broadphase tests a link's sphere against, so that a link by a
+    table's leg is no candidate of its far edge; and a box per part (`rotations` box → world
+    (S, 3, 3), `box_centres` (S, 3), `half_extents` (S, 3)), tighter on flat pieces, against
+    which the mid-phase's outer link coverings prove a pair free. The part of the object
+    inside each part's region lies in both its sphere and its box."""
+
+    centres: np.ndarray
+    radii: np.ndarray
+    rotations: np.ndarray
+    box_centres: np.ndarray
+    half_extents: np.ndarray
+
+
+def covering_parts(obstacle: MeshObstacle | PointsObstacle, size: float = PART_SIZE) -> ObjectParts:
+    """The obstacle's `ObjectParts`. A mesh: a grid over each convex piece's bounding box,
+    keeping the cells whose sphere meets the piece (the cell is the part's box, its
+    circumscribed sphere the part's sphere); a cloud: its points split at the median of their
+    longest side until a part is `size` across (the part's points' box and bounding sphere,
+    inflated by the point radius)."""
     if isinstance(obstacle, PointsObstacle):
-        return _cloud_spheres(np.asarray(obstacle.points, dtype=np.float64), obstacle.radius, size)
+        return _cloud_parts(np.asarray(obstacle.points, dtype=np.float64), obstacle.radius, size)
     rotation = rotation_from_quaternion(obstacle.orientation)
     position = np.asarray(obstacle.position, dtype=np.float64)
-    centres, radii = [], []
+    centres, radii, rotations, halves = [], [], [], []
     for piece, box in zip(object_pieces(obstacle), bounding_boxes(obstacle), strict=True):
         cells = np.maximum(1, np.ceil(2 * box.half_extents / size)).astype(np.int64)
         steps = [(np.arange(c) + 0.5) / c * 2 - 1 for c in cells]  # cell centres in [−1, 1]
         grid = np.stack(np.meshgrid(*steps, indexing="ij"), axis=-1).reshape(-1, 3)
         world = (grid * box.half_extents) @ box.rotation.T + box.centre
-        radius = float(np.linalg.norm(box.half_extents / cells))
+        half = box.half_extents / cells
+        radius = float(np.linalg.norm(half))
         # A sphere meeting the piece inflated by its margin has every plane value ≤ r + margin.
         meets = piece.outer.within((world - position) @ rotation, radius + piece.margin)
+        kept = int(meets.sum())
         centres.append(world[meets])
-        radii.append(np.full(int(meets.sum()), radius))
-    return np.concatenate(centres), np.concatenate(radii)
+        radii.append(np.full(kept, radius))
+        rotations.append(np.broadcast_to(box.rotation, (kept, 3, 3)))
+        halves.append(np.broadcast_to(half, (kept, 3)))
+    centre = np.concatenate(centres)
+    return ObjectParts(
+        centre, np.concatenate(radii), np.concatenate(rotations), centre, np.concatenate(halves)
+    )
 
 
-def _cloud_spheres(points: np.ndarray, radius: float, size: float) -> tuple[np.ndarray, np.ndarray]:
-    centres, radii = [], []
+def _cloud_parts(points: np.ndarray, radius: float, size: float) -> ObjectParts:
+    centres, radii, low_corners, high_corners = [], [], [], []
     parts = [points]
     while parts:
         part = parts.pop()
@@ -173,8 +195,15 @@ def _cloud_spheres(points: np.ndarray, radius: float, size: float) -> tuple[np.n
             centre = 0.5 * (low + high)
             centres.append(centre)
             radii.append(float(np.linalg.norm(part - centre, axis=1).max()) + radius)
+            low_corners.append(low - radius)
+            high_corners.append(high + radius)
             continue
         order = np.argsort(part[:, int(np.argmax(high - low))], kind="stable")
         half = len(part) // 2
         parts += [part[order[:half]], part[order[half:]]]
-    return np.array(centres).reshape(-1, 3), np.array(radii)
+    centre = np.array(centres).reshape(-1, 3)
+    low_all, high_all = np.array(low_corners).reshape(-1, 3), np.array(high_corners).reshape(-1, 3)
+    rotations = np.broadcast_to(np.eye(3), (len(centre), 3, 3))
+    return ObjectParts(
+        centre, np.array(radii), rotations, 0.5 * (low_all + high_all), 0.5 * (high_all - low_all)
+    )

@@ -361,10 +361,12 @@ class LinksHead(nn.Module):
             return lb, ub
         layout, types = self.layout, self.layout.link_type
         for name, where in self.kinds(b).items():
-            if name == "object":
-                continue  # no coverings of meshes or clouds: ambiguous, a network answers
             r, ga = row[where], a[where]
-            if name == "link":
+            if name == "object":
+                low, high = self.bounds.objects(
+                    rot[r, ga], pos[r, ga], types[ga], layout, ga, -1 - b[where]
+                )
+            elif name == "link":
                 gb = b[where]
                 low, high = self.bounds.links(
                     rot[r, ga], pos[r, ga], types[ga], rot[r, gb], pos[r, gb], types[gb]
@@ -478,9 +480,10 @@ def with_term_margins(model: nn.Module) -> nn.Module:
     return model
 
 
-SETTLING_VERSION = 2
+SETTLING_VERSION = 3
 """Which rule the mid-phase's settled pairs answer by (`settled_values`), recorded with a links
-model's certificate: 2 since pairs proved free answer above every cut (1: their lb). A
+model's certificate: 3 since link–object pairs are proved free by the objects' parts
+(`SphereBounds.objects`; 2: pairs proved free answer above every cut; 1: their lb). A
 certificate computed under another rule is not one of the pass that serves."""
 
 PROVEN_OFFSET = MAX_DISTANCE

@@ -20,7 +20,7 @@ import torch
 from torch import nn
 
 from deepcollide_core.geometry.distances import point_box_distance
-from deepcollide_core.linkpairs import LinkShape
+from deepcollide_core.linkpairs import LinkShape, PairLayout
 from deepcollide_core.spheres import SphereModel
 
 __all__ = ["NO_SPHERE", "SphereBounds"]
@@ -72,6 +72,22 @@ class SphereBounds(nn.Module):
         radii = getattr(self, f"{kind}_radii").to(rot.dtype).index_select(0, types)
         return torch.matmul(centres, rot.transpose(1, 2)) + pos[:, None], radii
 
+    def _box_gap(
+        self,
+        kind: str,
+        rot: torch.Tensor,
+        pos: torch.Tensor,
+        types: torch.Tensor,
+        centre: torch.Tensor,
+        rotation: torch.Tensor,
+        half: torch.Tensor,
+    ) -> torch.Tensor:
+        """The `kind` covering's signed distance (m,) to boxes (centre (m, 3), rotation
+        box→world (m, 3, 3), half extents (m, 3))."""
+        spheres, radii = self._world(kind, rot, pos, types)
+        local = torch.matmul(spheres - centre[:, None], rotation)  # (m, K, 3) box frame
+        return (point_box_distance(local, half[:, None].expand_as(local)) - radii).amin(dim=1)
+
     def box(
         self,
         rot: torch.Tensor,
@@ -83,13 +99,64 @@ class SphereBounds(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """(lb, ub) (m,) of links (frames rot (m, 3, 3), pos (m, 3), types (m,)) against boxes
         (centre (m, 3), rotation box→world (m, 3, 3), half extents (m, 3))."""
-        bounds = []
-        for kind in ("outer", "inner"):
-            spheres, radii = self._world(kind, rot, pos, types)
-            local = torch.matmul(spheres - centre[:, None], rotation)  # (m, K, 3) box frame
-            gap = point_box_distance(local, half[:, None].expand_as(local)) - radii
-            bounds.append(gap.amin(dim=1))
-        return bounds[0], bounds[1]
+        return (
+            self._box_gap("outer", rot, pos, types, centre, rotation, half),
+            self._box_gap("inner", rot, pos, types, centre, rotation, half),
+        )
+
+    def objects(
+        self,
+        rot: torch.Tensor,
+        pos: torch.Tensor,
+        types: torch.Tensor,
+        layout: PairLayout,
+        link: torch.Tensor,
+        obstacle: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(lb, ub) (m,) of links (global `link`) against meshes or clouds (`obstacle`): lb is
+        the outer covering's distance to the object's parts near the link's sphere
+        (`PairLayout.near_parts`), each part's the larger of its box's and its sphere's (the
+        object lies in both); +∞ without a near part. A lower bound on the pair's clearance up
+        to `BROADPHASE_MARGIN` (the parts not near are farther), so lb > 0 proves the pair
+        free. No inner covering of an object exists:
+        ub is +∞, so no object pair proves a collision."""
+        centre = torch.matmul(rot, layout.link_centre.to(rot.dtype)[link][..., None])[..., 0]
+        pair, part = layout.near_parts(centre + pos, link, obstacle)
+        r, p, t = rot[pair], pos[pair], types[pair]
+        boxes = self._box_gap(
+            "outer",
+            r,
+            p,
+            t,
+            layout.part_box_centre.to(rot.dtype)[part],
+            layout.part_box_rotation.to(rot.dtype)[part],
+            layout.part_box_half.to(rot.dtype)[part],
+        )
+        spheres = self._sphere_gap(
+            "outer",
+            r,
+            p,
+            t,
+            layout.part_centre.to(rot.dtype)[part],
+            layout.part_radius.to(rot.dtype)[part],
+        )
+        upper = torch.full(link.shape, torch.inf, dtype=rot.dtype, device=rot.device)
+        lower = upper.scatter_reduce(0, pair, torch.maximum(boxes, spheres), "amin")
+        return lower, upper
+
+    def _sphere_gap(
+        self,
+        kind: str,
+        rot: torch.Tensor,
+        pos: torch.Tensor,
+        types: torch.Tensor,
+        centre: torch.Tensor,
+        radius: torch.Tensor,
+    ) -> torch.Tensor:
+        """The `kind` covering's signed distance (m,) to spheres (centre (m, 3), radius (m,))."""
+        spheres, radii = self._world(kind, rot, pos, types)
+        gap = (spheres - centre[:, None]).norm(dim=2) - radii - radius[:, None]
+        return gap.amin(dim=1)
 
     def sphere(
         self,
@@ -100,12 +167,10 @@ class SphereBounds(nn.Module):
         radius: torch.Tensor,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """(lb, ub) (m,) of links against spheres (centre (m, 3), radius (m,))."""
-        bounds = []
-        for kind in ("outer", "inner"):
-            spheres, radii = self._world(kind, rot, pos, types)
-            gap = (spheres - centre[:, None]).norm(dim=2) - radii - radius[:, None]
-            bounds.append(gap.amin(dim=1))
-        return bounds[0], bounds[1]
+        return (
+            self._sphere_gap("outer", rot, pos, types, centre, radius),
+            self._sphere_gap("inner", rot, pos, types, centre, radius),
+        )
 
     def links(
         self,

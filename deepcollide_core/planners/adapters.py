@@ -173,8 +173,8 @@ def plan(
         # AORRTC (ompl 2.0.1; ompl/ompl#1420) misbuilds the path of its first straight-edge
         # check as goal -> ... -> goal, simplifies it to length 0 and answers "Invalid goal"
         # whenever the start-goal edge is free. That edge is the shortest path: answer it.
-        path = np.stack([start, goal]).astype(np.float64)
-        return PlanResult(path, _EXACT_SOLUTION, time.process_time() - began)
+        straight = np.stack([start, goal]).astype(np.float64)
+        return PlanResult(straight, _EXACT_SOLUTION, time.process_time() - began)
     setup = og.SimpleSetup(si)
     setup.setStartAndGoalStates(ends["start"], ends["goal"])
     chosen = PLANNERS[planner](si)

@@ -18,12 +18,12 @@ from deepcollide_core.geometry.links import link_geometries
 from deepcollide_core.geometry.obstacles import (
     PART_SIZE,
     bounding_boxes,
-    covering_spheres,
+    covering_parts,
     object_pieces,
     placed_vertices,
 )
 from deepcollide_core.kinematics import SceneKinematics
-from deepcollide_core.linkpairs import PairLayout
+from deepcollide_core.linkpairs import BROADPHASE_MARGIN, PairLayout
 from deepcollide_core.meshfiles import MESH_DIR_ENV, check_mesh
 from deepcollide_core.models.links import PROVEN_OFFSET, LinksHead
 from deepcollide_core.pipeline import run_training
@@ -184,13 +184,16 @@ def test_cloud_distances_are_the_nearest_point_of_every_hull() -> None:
 
 @pytest.mark.parametrize("arrangement", ["cell", "cell-points"])
 def test_an_objects_parts_hold_all_of_it_as_it_collides(arrangement: str) -> None:
-    """The pair kind's broadphase tests links against these spheres only: a point of the
-    object (inflated by its margin or point radius) outside them would be a missed pair."""
+    """The pair kind's broadphase tests links against the parts' spheres, and its mid-phase
+    proves pairs free against the parts' boxes: a point of the object (inflated by its margin
+    or point radius) outside a part's sphere and box both would be a missed pair."""
     scene = generate_cell(CELL.model_copy(update={"arrangement": arrangement, "points": 1500}))
     rng = np.random.default_rng(0)
+    thinnest = np.inf
     for obstacle in scene.obstacles:
         assert isinstance(obstacle, MeshObstacle | PointsObstacle)
-        centres, radii = covering_spheres(obstacle)
+        parts = covering_parts(obstacle)
+        radii = parts.radii
         inflation = obstacle.radius if isinstance(obstacle, PointsObstacle) else 0.0
         # Parts about PART_SIZE across (a cell's or a split's half diagonal at most): the
         # broadphase's selectivity rests on it, not on one sphere round the whole object.
@@ -208,8 +211,18 @@ def test_an_objects_parts_hold_all_of_it_as_it_collides(arrangement: str) -> Non
                 chunks.append(world[piece.outer.within(local, piece.margin)])
             points = np.concatenate(chunks)
             reach = np.zeros(len(points))
-        gap = np.linalg.norm(points[:, None] - centres[None], axis=2) + reach[:, None]
-        assert len(points) > 100 and (gap <= radii[None] + 1e-9).any(axis=1).all()
+        gap = np.linalg.norm(points[:, None] - parts.centres[None], axis=2) + reach[:, None]
+        in_sphere = gap <= radii[None] + 1e-9
+        local = np.einsum(
+            "psj,sjk->psk", points[:, None] - parts.box_centres[None], parts.rotations
+        )
+        in_box = (np.abs(local) + reach[:, None, None] <= parts.half_extents[None] + 1e-9).all(
+            axis=2
+        )
+        assert len(points) > 100 and (in_sphere & in_box).any(axis=1).all()
+        thinnest = min(thinnest, float((parts.half_extents.min(axis=1) / radii).min()))
+    # The boxes are what settles pairs: on a flat piece they are thinner than the spheres.
+    assert thinnest < 0.5
 
 
 @pytest.mark.parametrize("arrangement", ["cell", "cell-points"])
@@ -292,6 +305,24 @@ def test_the_pair_kind_learns_meshes_and_clouds_through_its_object_network(
         torch.testing.assert_close(fast.clearance(rows.float()), reference, atol=1e-5, rtol=0)
     compiled = linkskernel.clearances(fast.compiled, q, MAX_DISTANCE, PROVEN_OFFSET)
     np.testing.assert_allclose(compiled, reference.double().numpy(), atol=1e-5)
+    # The parts' boxes and spheres prove link–object pairs free, never one in contact.
+    with ClearanceWorld(predictor.scene) as pairs:
+        labelled = pairs.label(q).clearances
+    assert labelled is not None
+    row, a, b = (
+        torch.from_numpy(v.astype(np.int64)) for v in (labelled.row, labelled.a, labelled.b)
+    )
+    with torch.no_grad():
+        lb, ub = model.head.pair_bounds(*model.head.frames(model.features(rows).float()), row, a, b)
+    objects = ((b < 0) & model.head.layout.obstacle_is_object[(-1 - b).clamp(min=0)]).numpy()
+    lower, exact = lb.double().numpy()[objects], labelled.distance[objects]
+    assert objects.sum() > 100 and np.isinf(ub.numpy()[objects]).all()
+    # Never free in contact; a lower bound on a free pair's clearance up to BROADPHASE_MARGIN
+    # (the parts not near the link are farther than it).
+    free = exact >= 0
+    assert (lower[~free] <= 0).all()
+    assert (np.minimum(lower, BROADPHASE_MARGIN)[free] <= exact[free] + 1e-5).all()
+    assert 0.3 < (lower > 0).mean() < (exact > 0).mean()
     edges = np.stack([q[:20], q[20:40]], axis=1)  # the edge walk answers as its points do
     walked = predictor.check_segments(edges, 0.1, threshold=0.5)
     points = interpolate(edges, 0.1, MAX_SEGMENT_POINTS)

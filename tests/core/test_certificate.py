@@ -177,19 +177,20 @@ def test_the_planner_edge_bounds_hold_on_fresh_planner_edges(
             assert caught[points.terms[:, t] == 1].mean() >= bound
 
 
-@pytest.mark.parametrize("settling", [None, 1])
+@pytest.mark.parametrize("settling", [None, 1, 2])
 def test_levels_certified_under_another_settling_rule_are_refused(
     certified: tuple[Registry, str], settling: int | None
 ) -> None:
-    """A links model certified before pairs proved free answered free (no `settling`, or 1)
-    answers no safety level: its bounds are not of the pass that serves. Thresholds still
-    answer, and the model retrained today certifies (the fixture's own levels answer)."""
+    """A links model certified under an older settling rule (no `settling`: before pairs
+    proved free answered free; 1; 2: before object pairs were settled) answers no safety
+    level: its bounds are not of the pass that serves. Thresholds still answer, and the model
+    retrained today certifies (the fixture's own levels answer)."""
     registry, model_id = certified
     served = Predictor.load(registry, model_id)
     assert served.manifest.evaluation.certification is not None
     assert served.manifest.evaluation.certification["settling"] == SETTLING_VERSION
     assert served.threshold_for(0.995, None) > 0
-    older = "m-00000000000005e7" if settling is None else "m-00000000000005e1"
+    older = {None: "m-00000000000005e7", 1: "m-00000000000005e1", 2: "m-00000000000005e2"}[settling]
     target = clone_model(registry.root, model_id, older)
     manifest = json.loads((target / MANIFEST_FILE).read_text())
     if settling is None:
