@@ -503,7 +503,6 @@ class _Workspace(NamedTuple):
     h2: np.ndarray
     values: np.ndarray  # (NET_ROWS,) float32
     seen: np.ndarray  # (Po,) int64: the `visit` an object pair was last listed in
-    object_lb: np.ndarray  # (Po,): an object pair's lb over its near parts, this visit
     visit: np.ndarray  # (1,) int64: configurations settled so far, this one included
 
 
@@ -543,7 +542,6 @@ def _workspace(t: KernelTables, nets: KernelNets) -> _Workspace:
         np.empty((NET_ROWS, hidden), dtype=np.float32),
         np.empty(NET_ROWS, dtype=np.float32),
         np.zeros(t.object_pairs.shape[0], dtype=np.int64),
-        np.empty(t.object_pairs.shape[0]),
         np.zeros(1, dtype=np.int64),
     )
 
@@ -687,9 +685,8 @@ def _settle(
         if gap2 >= t.flat_reach2[r]:
             continue
         kind, p = t.flat_pairs[r, 0], t.flat_pairs[r, 1]
-        listed = kind == 3 and w.seen[p] == w.visit[0]  # another of its parts is near
-        if listed and not t.has_bounds:
-            continue
+        if kind == 3 and w.seen[p] == w.visit[0]:
+            continue  # listed already: another of its parts may touch the link
         margin = _pair_margin(t, kind, p)
         g, other = first, second if kind == 2 else second - links
         ub = np.inf
@@ -705,15 +702,12 @@ def _settle(
             else:
                 near = math.sqrt(gap2) - (t.obstacle_radius[other] if kind == 1 else 0.0)
             near -= t.outer_reach[g] + (t.outer_reach[other] if kind == 2 else 0.0)
-            if near - margin > relevant:
-                continue
-            if kind == 3:  # its lb: over its near parts, folded after the loop
+            if near > 0.0 or near - margin > relevant:
+                continue  # proved free (lb ≥ near > 0; models.links.PROVEN_FREE), or too far
+            if kind == 3:  # a part proved clear leaves the pair to its other near parts
                 part = other - t.obstacle_position.shape[0]
-                bound = _part_bound(frames[g], types[g], part, t, w.spheres)
-                if listed:
-                    w.object_lb[p] = min(w.object_lb[p], bound)
+                if _part_bound(frames[g], types[g], part, t, w.spheres) > 0.0:
                     continue
-                w.object_lb[p] = bound
             else:
                 type_b = types[other] if kind == 2 else 0
                 frame_b = frames[other] if kind == 2 else frames[g]
@@ -728,13 +722,11 @@ def _settle(
                     obstacles,
                     w.spheres,
                 )
-                value = np.inf
-                if lb > 0.0:  # proved free: above every cut (models.links.settled_values)
-                    value = lb + proven_offset - margin
-                elif ub < 0.0:
+                if lb > 0.0:  # proved free: never the nearest (models.links.PROVEN_FREE)
+                    continue
+                if ub < 0.0:
                     value = ub - proven_offset - margin
                     proven = True
-                if value < np.inf:
                     lowest[owner] = min(lowest[owner], value)
                     if value <= stop:
                         return True
@@ -745,11 +737,7 @@ def _settle(
         count += 1
     for r in range(count):
         kind, p = w.pair_kind[r], w.pair_index[r]
-        if kind == 3 and t.has_bounds and w.object_lb[p] > 0.0:  # its parts prove it free
-            lowest[owner] = min(
-                lowest[owner], w.object_lb[p] + proven_offset - _pair_margin(t, kind, p)
-            )
-        elif proven:  # a configuration proved colliding asks no network: its pairs answer ub
+        if proven:  # a configuration proved colliding asks no network: its pairs answer ub
             lowest[owner] = min(lowest[owner], w.pair_ub[r] - _pair_margin(t, kind, p))
         else:
             _queue(t, nets, w, kind, p, owner, lowest)
@@ -863,8 +851,8 @@ def clearances(
 ) -> np.ndarray:
     """Each configuration's clearance (n,) float64 under `model` (`compiled`), in metres, at
     most `max_distance` (a pair proved penetrating answers its ub less `proven_offset`, one
-    proved free its lb plus it: models.links.settled_values), from rows q (n, dof) read as
-    float32, as the model does."""
+    proved free nothing: models.links.settled_values), from rows q (n, dof) read as float32,
+    as the model does."""
     rows = np.ascontiguousarray(q)
     return _split(
         lambda part, *a: _clearances(model, part, *a), rows, threads, max_distance, proven_offset

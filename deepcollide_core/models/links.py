@@ -54,6 +54,7 @@ __all__ = [
     "CLEARANCE_UNIT",
     "LOGIT_METRES",
     "NET_NAMES",
+    "PROVEN_FREE",
     "PROVEN_OFFSET",
     "SETTLING_VERSION",
     "Fourier",
@@ -483,25 +484,31 @@ def with_term_margins(model: nn.Module) -> nn.Module:
 SETTLING_VERSION = 3
 """Which rule the mid-phase's settled pairs answer by (`settled_values`), recorded with a links
 model's certificate: 3 since link–object pairs are proved free by the objects' parts
-(`SphereBounds.objects`; 2: pairs proved free answer above every cut; 1: their lb). A
-certificate computed under another rule is not one of the pass that serves."""
+(`SphereBounds.objects`) and a pair proved free answers `PROVEN_FREE`, whatever its lb (2:
+its lb plus `PROVEN_OFFSET`; 1: its lb). A certificate computed under another rule is not one
+of the pass that serves."""
 
 PROVEN_OFFSET = MAX_DISTANCE
-"""Metres a pair proved penetrating answers below its coverings' ub, and a pair proved free
-above their lb. Below (above) every threshold's clearance margin: a proof outranks any
-calibration — a certified threshold may sit at a negative margin (an accurate model's 99.5 %
-point was at −0.17 mm) or at several millimetres — while a proved collision keeps the
-coverings' gradient, pointing out of it. A configuration whose every candidate pair is proved
-free thus answers `MAX_DISTANCE`, free at every threshold and safety level, as one with no
-candidate pair does: its term margins buy no recall (the outer coverings contain the links)
-and would only give its free space away."""
+"""Metres a pair proved penetrating answers below its coverings' ub: below every threshold's
+clearance margin, so a proof outranks any calibration — a certified threshold may sit at a
+negative margin (an accurate model's 99.5 % point was at −0.17 mm) or at several millimetres
+— while a proved collision keeps the coverings' gradient, pointing out of it."""
+
+PROVEN_FREE = math.inf
+"""What a pair proved free answers: never a configuration's nearest pair, so one whose every
+candidate pair is proved free answers `MAX_DISTANCE`, free at every threshold and safety level,
+as one with no candidate pair does (its term margins buy no recall: the outer coverings
+contain the links). As the answer does not depend on lb, the compiled pass drops a pair its
+bounding spheres alone prove free (a lower bound of lb, linkskernel._settle) without
+computing lb."""
 
 
 def settled_values(lb: torch.Tensor, ub: torch.Tensor) -> torch.Tensor:
-    """The mid-phase's answer of each pair (metres): lb + `PROVEN_OFFSET` where proved free,
+    """The mid-phase's answer of each pair (metres): `PROVEN_FREE` where proved free (lb > 0),
     ub − `PROVEN_OFFSET` where proved penetrating, ub where ambiguous (a network's where
     asked)."""
-    return torch.where(lb > 0, lb + PROVEN_OFFSET, torch.where(ub < 0, ub - PROVEN_OFFSET, ub))
+    free = torch.full_like(lb, PROVEN_FREE)
+    return torch.where(lb > 0, free, torch.where(ub < 0, ub - PROVEN_OFFSET, ub))
 
 
 def proven_colliding(row: torch.Tensor, ub: torch.Tensor, configurations: int) -> torch.Tensor:

@@ -72,22 +72,6 @@ class SphereBounds(nn.Module):
         radii = getattr(self, f"{kind}_radii").to(rot.dtype).index_select(0, types)
         return torch.matmul(centres, rot.transpose(1, 2)) + pos[:, None], radii
 
-    def _box_gap(
-        self,
-        kind: str,
-        rot: torch.Tensor,
-        pos: torch.Tensor,
-        types: torch.Tensor,
-        centre: torch.Tensor,
-        rotation: torch.Tensor,
-        half: torch.Tensor,
-    ) -> torch.Tensor:
-        """The `kind` covering's signed distance (m,) to boxes (centre (m, 3), rotation
-        box→world (m, 3, 3), half extents (m, 3))."""
-        spheres, radii = self._world(kind, rot, pos, types)
-        local = torch.matmul(spheres - centre[:, None], rotation)  # (m, K, 3) box frame
-        return (point_box_distance(local, half[:, None].expand_as(local)) - radii).amin(dim=1)
-
     def box(
         self,
         rot: torch.Tensor,
@@ -99,10 +83,20 @@ class SphereBounds(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """(lb, ub) (m,) of links (frames rot (m, 3, 3), pos (m, 3), types (m,)) against boxes
         (centre (m, 3), rotation box→world (m, 3, 3), half extents (m, 3))."""
-        return (
-            self._box_gap("outer", rot, pos, types, centre, rotation, half),
-            self._box_gap("inner", rot, pos, types, centre, rotation, half),
-        )
+        outer, inner = (self._world(kind, rot, pos, types) for kind in ("outer", "inner"))
+        return _box_gap(*outer, centre, rotation, half), _box_gap(*inner, centre, rotation, half)
+
+    def sphere(
+        self,
+        rot: torch.Tensor,
+        pos: torch.Tensor,
+        types: torch.Tensor,
+        centre: torch.Tensor,
+        radius: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(lb, ub) (m,) of links against spheres (centre (m, 3), radius (m,))."""
+        outer, inner = (self._world(kind, rot, pos, types) for kind in ("outer", "inner"))
+        return _sphere_gap(*outer, centre, radius), _sphere_gap(*inner, centre, radius)
 
     def objects(
         self,
@@ -118,59 +112,24 @@ class SphereBounds(nn.Module):
         (`PairLayout.near_parts`), each part's the larger of its box's and its sphere's (the
         object lies in both); +∞ without a near part. A lower bound on the pair's clearance up
         to `BROADPHASE_MARGIN` (the parts not near are farther), so lb > 0 proves the pair
-        free. No inner covering of an object exists:
-        ub is +∞, so no object pair proves a collision."""
-        centre = torch.matmul(rot, layout.link_centre.to(rot.dtype)[link][..., None])[..., 0]
+        free. No inner covering of an object exists: ub is +∞, so no object pair proves a
+        collision."""
+        dtype = rot.dtype
+        centre = torch.matmul(rot, layout.link_centre.to(dtype)[link][..., None])[..., 0]
         pair, part = layout.near_parts(centre + pos, link, obstacle)
-        r, p, t = rot[pair], pos[pair], types[pair]
-        boxes = self._box_gap(
-            "outer",
-            r,
-            p,
-            t,
-            layout.part_box_centre.to(rot.dtype)[part],
-            layout.part_box_rotation.to(rot.dtype)[part],
-            layout.part_box_half.to(rot.dtype)[part],
+        outer = self._world("outer", rot[pair], pos[pair], types[pair])
+        boxes = _box_gap(
+            *outer,
+            layout.part_box_centre.to(dtype)[part],
+            layout.part_box_rotation.to(dtype)[part],
+            layout.part_box_half.to(dtype)[part],
         )
-        spheres = self._sphere_gap(
-            "outer",
-            r,
-            p,
-            t,
-            layout.part_centre.to(rot.dtype)[part],
-            layout.part_radius.to(rot.dtype)[part],
+        spheres = _sphere_gap(
+            *outer, layout.part_centre.to(dtype)[part], layout.part_radius.to(dtype)[part]
         )
-        upper = torch.full(link.shape, torch.inf, dtype=rot.dtype, device=rot.device)
+        upper = torch.full(link.shape, torch.inf, dtype=dtype, device=rot.device)
         lower = upper.scatter_reduce(0, pair, torch.maximum(boxes, spheres), "amin")
         return lower, upper
-
-    def _sphere_gap(
-        self,
-        kind: str,
-        rot: torch.Tensor,
-        pos: torch.Tensor,
-        types: torch.Tensor,
-        centre: torch.Tensor,
-        radius: torch.Tensor,
-    ) -> torch.Tensor:
-        """The `kind` covering's signed distance (m,) to spheres (centre (m, 3), radius (m,))."""
-        spheres, radii = self._world(kind, rot, pos, types)
-        gap = (spheres - centre[:, None]).norm(dim=2) - radii - radius[:, None]
-        return gap.amin(dim=1)
-
-    def sphere(
-        self,
-        rot: torch.Tensor,
-        pos: torch.Tensor,
-        types: torch.Tensor,
-        centre: torch.Tensor,
-        radius: torch.Tensor,
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """(lb, ub) (m,) of links against spheres (centre (m, 3), radius (m,))."""
-        return (
-            self._sphere_gap("outer", rot, pos, types, centre, radius),
-            self._sphere_gap("inner", rot, pos, types, centre, radius),
-        )
 
     def links(
         self,
@@ -189,3 +148,23 @@ class SphereBounds(nn.Module):
             gap = torch.cdist(spheres_a, spheres_b) - radii_a[:, :, None] - radii_b[:, None, :]
             bounds.append(gap.flatten(1).amin(dim=1))
         return bounds[0], bounds[1]
+
+
+def _box_gap(
+    spheres: torch.Tensor,
+    radii: torch.Tensor,
+    centre: torch.Tensor,
+    rotation: torch.Tensor,
+    half: torch.Tensor,
+) -> torch.Tensor:
+    """Signed distance (m,) of placed coverings (spheres (m, K, 3), radii (m, K)) to boxes
+    (centre (m, 3), rotation box→world (m, 3, 3), half extents (m, 3))."""
+    local = torch.matmul(spheres - centre[:, None], rotation)  # (m, K, 3) box frame
+    return (point_box_distance(local, half[:, None].expand_as(local)) - radii).amin(dim=1)
+
+
+def _sphere_gap(
+    spheres: torch.Tensor, radii: torch.Tensor, centre: torch.Tensor, radius: torch.Tensor
+) -> torch.Tensor:
+    """Signed distance (m,) of placed coverings to spheres (centre (m, 3), radius (m,))."""
+    return ((spheres - centre[:, None]).norm(dim=2) - radii - radius[:, None]).amin(dim=1)
