@@ -527,10 +527,14 @@ def kernel_tables(fast: FastLinks) -> linkskernel.KernelTables:
                 )
             ]
         ),
-        box_margin=f64(fast.env_margin[layout.box_pairs[:, 0]]),
-        sphere_margin=f64(fast.env_margin[layout.sphere_pairs[:, 0]]),
-        link_margin=f64(fast.pair_margin[layout.link_pairs[:, 0], layout.link_pairs[:, 1]]),
-        object_margin=f64(fast.env_margin[layout.object_pairs[:, 0]]),
+        flat_margin=np.concatenate(  # in `_flat_pairs` order
+            [
+                f64(fast.env_margin[layout.box_pairs[:, 0]]),
+                f64(fast.env_margin[layout.sphere_pairs[:, 0]]),
+                f64(fast.pair_margin[layout.link_pairs[:, 0], layout.link_pairs[:, 1]]),
+                f64(fast.env_margin[layout.object_pairs[layout.part_pairs[:, 2], 0]]),
+            ]
+        ),
         obstacle_position=f64(layout.obstacle_position),
         obstacle_rotation=f64(layout.obstacle_rotation),
         obstacle_half=f64(layout.obstacle_half_extents),

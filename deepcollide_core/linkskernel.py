@@ -83,10 +83,7 @@ class KernelTables(NamedTuple):
     # 3 object), index in its kind, global link, the other end in [links (G); obstacles (O);
     # parts (S)]: an object pair has an entry per part that can meet its link
     flat_reach2: np.ndarray  # (P,)
-    box_margin: np.ndarray  # (Pb,) the pair's term margin (metres), subtracted from its answer
-    sphere_margin: np.ndarray
-    link_margin: np.ndarray
-    object_margin: np.ndarray
+    flat_margin: np.ndarray  # (P,) each entry's pair's term margin (metres), less its answer
     obstacle_position: np.ndarray  # (O, 3)
     obstacle_rotation: np.ndarray  # (O, 3, 3) obstacle → world
     obstacle_half: np.ndarray  # (O, 3)
@@ -147,6 +144,11 @@ def _jit(function: Any) -> Any:
     return njit(cache=True, nogil=True)(function) if njit is not None else function
 
 
+def _inline(function: Any) -> Any:
+    """`_jit`, inlined into its callers in numba's IR."""
+    return njit(cache=True, nogil=True, inline="always")(function) if njit is not None else function
+
+
 @_jit
 def _transform(frame: np.ndarray, v: np.ndarray) -> np.ndarray:
     """R·v + t of a 4×4 transform (written out: slices of it are not contiguous)."""
@@ -166,7 +168,7 @@ def _untransform(rot: np.ndarray, origin: np.ndarray, v: np.ndarray) -> np.ndarr
     return out
 
 
-@_jit
+@_inline
 def _frames_one(
     q: np.ndarray,
     parent: np.ndarray,
@@ -185,7 +187,9 @@ def _frames_one(
     into preallocated arrays: numba's `@` on a 4×4 is a BLAS call, and with a temporary per
     joint it cost 18 µs per configuration (docs/PERFORMANCE.md)."""
     for r in range(base.shape[0]):
-        out[base_global[r]] = base[r]
+        for a in range(4):
+            for b in range(4):
+                out[base_global[r], a, b] = base[r, a, b]
     for j in range(parent.shape[0]):
         s, c, t = 0.0, 0.0, 0.0
         if kind[j] == 1:
@@ -202,58 +206,66 @@ def _frames_one(
                     + t * parts[j, 3, a, b]
                 )
         p = parent[j]
-        frame = base[-1 - p] if p < 0 else moving[p]
+        frame = base if p < 0 else moving  # (no view: each is a reference taken and released)
+        f = -1 - p if p < 0 else p
         for a in range(4):
             for b in range(4):
-                moving[j, a, b] = (
-                    frame[a, 0] * joint[0, b]
-                    + frame[a, 1] * joint[1, b]
-                    + frame[a, 2] * joint[2, b]
-                    + frame[a, 3] * joint[3, b]
+                value = (
+                    frame[f, a, 0] * joint[0, b]
+                    + frame[f, a, 1] * joint[1, b]
+                    + frame[f, a, 2] * joint[2, b]
+                    + frame[f, a, 3] * joint[3, b]
                 )
-        out[moving_global[j]] = moving[j]
+                moving[j, a, b] = value
+                out[moving_global[j], a, b] = value
 
 
-@_jit
-def _place(frame: np.ndarray, local: np.ndarray, out: np.ndarray) -> None:
-    """Points (K, 3) of a link frame in the world, one R·p + t per row, into `out` (no
-    allocation: this runs for every candidate pair)."""
-    for k in range(local.shape[0]):
+@_inline
+def _place(
+    frames: np.ndarray, g: int, local: np.ndarray, ta: int, out: np.ndarray, slot: int
+) -> None:
+    """Spheres local[ta] (K, 3) of link g (frames (G, 4, 4)) in the world, one R·p + t per
+    row, into out[slot] (K, 3). Helpers index whole arrays instead of taking slices: every
+    slice is a view whose reference is taken and released (two atomic operations), and at
+    one per sphere that was a third of a configuration's time."""
+    for k in range(local.shape[1]):
         for a in range(3):
-            out[k, a] = (
-                frame[a, 0] * local[k, 0]
-                + frame[a, 1] * local[k, 1]
-                + frame[a, 2] * local[k, 2]
-                + frame[a, 3]
+            out[slot, k, a] = (
+                frames[g, a, 0] * local[ta, k, 0]
+                + frames[g, a, 1] * local[ta, k, 1]
+                + frames[g, a, 2] * local[ta, k, 2]
+                + frames[g, a, 3]
             )
 
 
-@_jit
-def _box_gap(point: np.ndarray, rot: np.ndarray, centre: np.ndarray, half: np.ndarray) -> float:
-    """Signed distance of a world point to an oriented box (geometry.distances)."""
+@_inline
+def _box_gap(
+    x: float, y: float, z: float, rot: np.ndarray, centre: np.ndarray, half: np.ndarray, o: int
+) -> float:
+    """Signed distance of world point (x, y, z) to box o (rot (·, 3, 3) box → world, centre
+    (·, 3), half extents (·, 3); geometry.distances)."""
+    dx, dy, dz = x - centre[o, 0], y - centre[o, 1], z - centre[o, 2]
     outside, inside = 0.0, -1e9
     for a in range(3):
-        local = (
-            rot[0, a] * (point[0] - centre[0])
-            + rot[1, a] * (point[1] - centre[1])
-            + rot[2, a] * (point[2] - centre[2])
-        )
-        excess = abs(local) - half[a]
+        local = rot[o, 0, a] * dx + rot[o, 1, a] * dy + rot[o, 2, a] * dz
+        excess = abs(local) - half[o, a]
         outside += max(excess, 0.0) ** 2
         inside = max(inside, excess)
     return math.sqrt(outside) + min(inside, 0.0)
 
 
-@_jit
-def _distance(a: np.ndarray, b: np.ndarray) -> float:
-    return math.sqrt((a[0] - b[0]) ** 2 + (a[1] - b[1]) ** 2 + (a[2] - b[2]) ** 2)
+@_inline
+def _distance(x: float, y: float, z: float, points: np.ndarray, i: int) -> float:
+    """Distance of (x, y, z) to points[i]."""
+    return math.sqrt((x - points[i, 0]) ** 2 + (y - points[i, 1]) ** 2 + (z - points[i, 2]) ** 2)
 
 
-@_jit
+@_inline
 def _bounds(
-    frame_a: np.ndarray,
+    frames: np.ndarray,
+    g: int,
     ta: int,
-    frame_b: np.ndarray,
+    h: int,
     tb: int,
     other: int,
     kind: int,
@@ -262,9 +274,9 @@ def _bounds(
     scratch: np.ndarray,
 ) -> tuple[float, float]:
     """(lb, ub) of one pair: outer and inner coverings' signed distance (models/midphase.py).
-    kind 0: link–box, 1: link–sphere (obstacle `other`), 2: link–link (frame_b, type tb).
-    A pair the outer covering proves free (lb > 0) gets ub = +inf: nothing reads it then.
-    `scratch` (2, K, 3) holds the placed spheres."""
+    kind 0: link g (type ta)–box, 1: link–sphere (obstacle `other`), 2: link–link (link h,
+    type tb). A pair the outer covering proves free (lb > 0) gets ub = +inf: nothing reads it
+    then. `scratch` (2, K, 3) holds the placed spheres."""
     pos, rot, half, radius = obstacles
     outer_c, outer_r, inner_c, inner_r = tables
     lb, ub = np.inf, np.inf
@@ -272,21 +284,26 @@ def _bounds(
         centres = outer_c if which == 0 else inner_c
         radii = outer_r if which == 0 else inner_r
         count = centres.shape[1]
-        spheres_a, spheres_b = scratch[0, :count], scratch[1, :count]
-        _place(frame_a, centres[ta], spheres_a)
+        _place(frames, g, centres, ta, scratch, 0)
         best = 1e9
         if kind == 2:
-            _place(frame_b, centres[tb], spheres_b)
-            for k in range(spheres_a.shape[0]):
-                for m in range(spheres_b.shape[0]):
-                    gap = _distance(spheres_a[k], spheres_b[m]) - radii[ta, k] - radii[tb, m]
-                    best = min(best, gap)
+            _place(frames, h, centres, tb, scratch, 1)
+            for k in range(count):
+                x, y, z = scratch[0, k, 0], scratch[0, k, 1], scratch[0, k, 2]
+                for m in range(count):
+                    gap = math.sqrt(
+                        (x - scratch[1, m, 0]) ** 2
+                        + (y - scratch[1, m, 1]) ** 2
+                        + (z - scratch[1, m, 2]) ** 2
+                    )
+                    best = min(best, gap - radii[ta, k] - radii[tb, m])
         else:
-            for k in range(spheres_a.shape[0]):
+            for k in range(count):
+                x, y, z = scratch[0, k, 0], scratch[0, k, 1], scratch[0, k, 2]
                 if kind == 0:
-                    gap = _box_gap(spheres_a[k], rot[other], pos[other], half[other])
+                    gap = _box_gap(x, y, z, rot, pos, half, other)
                 else:
-                    gap = _distance(spheres_a[k], pos[other]) - radius[other]
+                    gap = _distance(x, y, z, pos, other) - radius[other]
                 best = min(best, gap - radii[ta, k])
         if which == 0:
             lb = best
@@ -297,23 +314,27 @@ def _bounds(
     return lb, ub
 
 
-@_jit
+@_inline
 def _part_bound(
-    frame: np.ndarray, ta: int, part: int, t: KernelTables, scratch: np.ndarray
+    frames: np.ndarray,
+    g: int,
+    ta: int,
+    part: int,
+    outer: tuple[np.ndarray, np.ndarray],
+    parts: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+    scratch: np.ndarray,
 ) -> float:
-    """A link's outer covering's distance to one part of an object: the larger of its box's
-    and its sphere's, as `models.midphase.SphereBounds.objects`."""
-    count = t.outer_centres.shape[1]
-    spheres = scratch[0, :count]
-    _place(frame, t.outer_centres[ta], spheres)
+    """Link g's (type ta) outer covering's distance to one part of an object: the larger of
+    its box's and its sphere's, as `models.midphase.SphereBounds.objects`."""
+    outer_c, outer_r = outer
+    box_rotation, box_centre, box_half, centre, radius = parts
+    _place(frames, g, outer_c, ta, scratch, 0)
     box, ball = np.inf, np.inf
-    for k in range(count):
-        r = t.outer_radii[ta, k]
-        gap = _box_gap(
-            spheres[k], t.part_box_rotation[part], t.part_box_centre[part], t.part_box_half[part]
-        )
-        box = min(box, gap - r)
-        ball = min(ball, _distance(spheres[k], t.part_centre[part]) - r - t.part_radius[part])
+    for k in range(outer_c.shape[1]):
+        x, y, z = scratch[0, k, 0], scratch[0, k, 1], scratch[0, k, 2]
+        r = outer_r[ta, k]
+        box = min(box, _box_gap(x, y, z, box_rotation, box_centre, box_half, part) - r)
+        ball = min(ball, _distance(x, y, z, centre, part) - r - radius[part])
     return max(box, ball)
 
 
@@ -492,6 +513,7 @@ class _Workspace(NamedTuple):
     pair_kind: np.ndarray  # (P,) one configuration's ambiguous pairs
     pair_index: np.ndarray  # (P,)
     pair_ub: np.ndarray  # (P,)
+    pair_margin: np.ndarray  # (P,)
     row: np.ndarray  # (W,) float64: one input row as built
     x: np.ndarray  # (KINDS, NET_ROWS, W) float32: the pending rows of each network
     type_a: np.ndarray  # (KINDS, NET_ROWS)
@@ -530,6 +552,7 @@ def _workspace(t: KernelTables, nets: KernelNets) -> _Workspace:
         np.empty((2, max(t.outer_centres.shape[1], t.inner_centres.shape[1]), 3)),
         np.empty(pairs, dtype=np.int64),
         np.empty(pairs, dtype=np.int64),
+        np.empty(pairs),
         np.empty(pairs),
         np.empty(widest),
         np.empty((KINDS, NET_ROWS, widest), dtype=np.float32),
@@ -570,18 +593,19 @@ def _flush(nets: KernelNets, kind: int, w: _Workspace, lowest: np.ndarray) -> No
     w.pending[kind] = 0
 
 
-@_jit
+@_inline
 def _queue(
     t: KernelTables,
     nets: KernelNets,
     w: _Workspace,
     kind: int,
     p: int,
+    margin: float,
     owner: int,
     lowest: np.ndarray,
 ) -> None:
-    """Build pair `p`'s (of `kind`) network input row from the current frames and queue it
-    for its network, running the network first if its queue is full."""
+    """Build pair `p`'s (of `kind`, term `margin`) network input row from the current frames
+    and queue it for its network, running the network first if its queue is full."""
     if w.pending[kind] == NET_ROWS:
         _flush(nets, kind, w, lowest)
     frames, types, row = w.frames, t.link_type, w.row
@@ -589,7 +613,7 @@ def _queue(
     if kind == 0 or kind == 3:  # the link's keypoints in a box's or an object's frame
         pairs = t.box_pairs if kind == 0 else t.object_pairs
         g, o = pairs[p, 0], pairs[p, 1]
-        type_a, margin = types[g], _pair_margin(t, kind, p)
+        type_a = types[g]
         width = _input_width(t.keypoints.shape[1], t.frequencies.shape[0], kind, t.shapes)
         rot, pos = t.obstacle_rotation[o], t.obstacle_position[o]
         local = _keypoints_in(frames[g], t.keypoints[type_a], rot, pos)
@@ -599,7 +623,7 @@ def _queue(
             _object_input(local, t.obstacle_shape[o], t.shapes, t.frequencies, row)
     elif kind == 1:
         g, o = t.sphere_pairs[p, 0], t.sphere_pairs[p, 1]
-        type_a, margin = types[g], t.sphere_margin[p]
+        type_a = types[g]
         width = _input_width(t.keypoints.shape[1], t.sphere_frequencies.shape[0], 1, t.shapes)
         _sphere_input(
             frames[g], t.obstacle_position[o], t.obstacle_radius[o], t.sphere_frequencies, row
@@ -608,7 +632,7 @@ def _queue(
         a, b = t.link_pairs[p, 0], t.link_pairs[p, 1]
         if types[a] > types[b]:  # the lower link type first, as the network was trained
             a, b = b, a
-        type_a, type_b, margin = types[a], types[b], t.link_margin[p]
+        type_a, type_b = types[a], types[b]
         width = _input_width(t.keypoints.shape[1], t.frequencies.shape[0], 2, t.shapes)
         _link_input(
             frames[a], frames[b], t.keypoints[type_a], t.keypoints[type_b], t.frequencies, row
@@ -621,17 +645,7 @@ def _queue(
     w.pending[kind] = r + 1
 
 
-@_jit
-def _pair_margin(t: KernelTables, kind: int, p: int) -> float:
-    """The term margin of pair p of its kind."""
-    if kind == 0:
-        return t.box_margin[p]
-    if kind == 1:
-        return t.sphere_margin[p]
-    return t.link_margin[p] if kind == 2 else t.object_margin[p]
-
-
-@_jit
+@_inline
 def _settle(
     t: KernelTables,
     nets: KernelNets,
@@ -666,61 +680,70 @@ def _settle(
         w.joint,
     )
     links = frames.shape[0]
+    link_centre = t.link_centre
     for g in range(links):
-        f, local = frames[g], t.link_centre[g]
         for a in range(3):
-            centres[g, a] = f[a, 0] * local[0] + f[a, 1] * local[1] + f[a, 2] * local[2] + f[a, 3]
+            centres[g, a] = (
+                frames[g, a, 0] * link_centre[g, 0]
+                + frames[g, a, 1] * link_centre[g, 1]
+                + frames[g, a, 2] * link_centre[g, 2]
+                + frames[g, a, 3]
+            )
     coverings = (t.outer_centres, t.outer_radii, t.inner_centres, t.inner_radii)
-    obstacles = (t.obstacle_position, t.obstacle_rotation, t.obstacle_half, t.obstacle_radius)
+    obstacle_position, obstacle_rotation = t.obstacle_position, t.obstacle_rotation
+    obstacle_half = t.obstacle_half
+    obstacles = (obstacle_position, obstacle_rotation, obstacle_half, t.obstacle_radius)
+    outer = (t.outer_centres, t.outer_radii)
+    parts = (t.part_box_rotation, t.part_box_centre, t.part_box_half, t.part_centre, t.part_radius)
     types = t.link_type
     proven = False
     count = 0
-    for r in range(t.flat_pairs.shape[0]):  # every kind of pair in one flat loop
-        first, second = t.flat_pairs[r, 2], t.flat_pairs[r, 3]
+    # Arrays read out of the tables once: each read of a field in the loop would take and
+    # release a reference (two atomic operations) every iteration.
+    flat_pairs, flat_reach2, flat_margin = t.flat_pairs, t.flat_reach2, t.flat_margin
+    outer_reach, part_radius, obstacle_radius = t.outer_reach, t.part_radius, t.obstacle_radius
+    has_bounds = t.has_bounds
+    seen, visit, spheres = w.seen, w.visit[0], w.spheres
+    listed_kind, listed_index, listed_ub = w.pair_kind, w.pair_index, w.pair_ub
+    listed_margin = w.pair_margin
+    obstacle_count = obstacle_position.shape[0]
+    for r in range(flat_pairs.shape[0]):  # every kind of pair in one flat loop
+        first, second = flat_pairs[r, 2], flat_pairs[r, 3]
         gap2 = (
             (centres[first, 0] - centres[second, 0]) ** 2
             + (centres[first, 1] - centres[second, 1]) ** 2
             + (centres[first, 2] - centres[second, 2]) ** 2
         )
-        if gap2 >= t.flat_reach2[r]:
+        if gap2 >= flat_reach2[r]:
             continue
-        kind, p = t.flat_pairs[r, 0], t.flat_pairs[r, 1]
-        if kind == 3 and w.seen[p] == w.visit[0]:
+        kind, p = flat_pairs[r, 0], flat_pairs[r, 1]
+        if kind == 3 and seen[p] == visit:
             continue  # listed already: another of its parts may touch the link
-        margin = _pair_margin(t, kind, p)
+        margin = flat_margin[r]
         g, other = first, second if kind == 2 else second - links
         ub = np.inf
-        if t.has_bounds:
+        if has_bounds:
             # The outer coverings lie within `outer_reach` of the link's centre, so the
             # centre's distance bounds the pair's lb from below: a far pair needs no more.
             if kind == 0:
-                near = _box_gap(
-                    centres[g], t.obstacle_rotation[other], centres[second], t.obstacle_half[other]
-                )
+                x, y, z = centres[g, 0], centres[g, 1], centres[g, 2]
+                near = _box_gap(x, y, z, obstacle_rotation, obstacle_position, obstacle_half, other)
             elif kind == 3:  # this part's distance: the pair is near if one of its parts is
-                near = math.sqrt(gap2) - t.part_radius[other - t.obstacle_position.shape[0]]
+                near = math.sqrt(gap2) - part_radius[other - obstacle_count]
             else:
-                near = math.sqrt(gap2) - (t.obstacle_radius[other] if kind == 1 else 0.0)
-            near -= t.outer_reach[g] + (t.outer_reach[other] if kind == 2 else 0.0)
+                near = math.sqrt(gap2) - (obstacle_radius[other] if kind == 1 else 0.0)
+            near -= outer_reach[g] + (outer_reach[other] if kind == 2 else 0.0)
             if near > 0.0 or near - margin > relevant:
                 continue  # proved free (lb ≥ near > 0; models.links.PROVEN_FREE), or too far
             if kind == 3:  # a part proved clear leaves the pair to its other near parts
-                part = other - t.obstacle_position.shape[0]
-                if _part_bound(frames[g], types[g], part, t, w.spheres) > 0.0:
+                part = other - obstacle_count
+                if _part_bound(frames, g, types[g], part, outer, parts, spheres) > 0.0:
                     continue
             else:
+                h = other if kind == 2 else g
                 type_b = types[other] if kind == 2 else 0
-                frame_b = frames[other] if kind == 2 else frames[g]
                 lb, ub = _bounds(
-                    frames[g],
-                    types[g],
-                    frame_b,
-                    type_b,
-                    other,
-                    kind,
-                    coverings,
-                    obstacles,
-                    w.spheres,
+                    frames, g, types[g], h, type_b, other, kind, coverings, obstacles, spheres
                 )
                 if lb > 0.0:  # proved free: never the nearest (models.links.PROVEN_FREE)
                     continue
@@ -732,15 +755,16 @@ def _settle(
                         return True
                     continue
         if kind == 3:
-            w.seen[p] = w.visit[0]
-        w.pair_kind[count], w.pair_index[count], w.pair_ub[count] = kind, p, ub
+            seen[p] = visit
+        listed_kind[count], listed_index[count], listed_ub[count] = kind, p, ub
+        listed_margin[count] = margin
         count += 1
     for r in range(count):
-        kind, p = w.pair_kind[r], w.pair_index[r]
+        kind, p = listed_kind[r], listed_index[r]
         if proven:  # a configuration proved colliding asks no network: its pairs answer ub
-            lowest[owner] = min(lowest[owner], w.pair_ub[r] - _pair_margin(t, kind, p))
+            lowest[owner] = min(lowest[owner], listed_ub[r] - listed_margin[r])
         else:
-            _queue(t, nets, w, kind, p, owner, lowest)
+            _queue(t, nets, w, kind, p, listed_margin[r], owner, lowest)
     return lowest[owner] <= stop
 
 
