@@ -469,36 +469,39 @@ def _net_rows(
     if not net.trained:
         out[:m] = 0.0
         return
-    width = net.first.shape[1]
+    first, type_rows, type_rows_b = net.first, net.type_rows, net.type_rows_b
+    hidden, hidden_bias, last = net.hidden, net.hidden_bias, net.out
+    width = first.shape[1]
+    # Whole arrays indexed, no row slices: a slice per weight row took and released a
+    # reference (two atomic operations) ~750 times a pass, most of a one-row pass's time.
     for r in range(m):
-        h1[r, :width] = net.type_rows[type_a[r]]
+        for j in range(width):
+            h1[r, j] = type_rows[type_a[r], j]
         if type_b[r] >= 0:
             for j in range(width):
-                h1[r, j] += net.type_rows_b[type_b[r], j]
-    for i in range(net.first.shape[0]):
-        weights = net.first[i]
+                h1[r, j] += type_rows_b[type_b[r], j]
+    for i in range(first.shape[0]):
         for r in range(m):
             xi = x[r, i]
             for j in range(width):
-                h1[r, j] += xi * weights[j]
+                h1[r, j] += xi * first[i, j]
     a, b = h1, h2
-    for d in range(net.hidden.shape[0]):
+    for d in range(hidden.shape[0]):
         for r in range(m):
             for j in range(width):
                 a[r, j] = max(a[r, j], 0.0)
-            b[r, :width] = net.hidden_bias[d]
+                b[r, j] = hidden_bias[d, j]
         for i in range(width):
-            weights = net.hidden[d, i]
             for r in range(m):
                 ai = a[r, i]
                 if ai != 0.0:
                     for j in range(width):
-                        b[r, j] += ai * weights[j]
+                        b[r, j] += ai * hidden[d, i, j]
         a, b = b, a
     for r in range(m):
         total = np.float32(net.out_bias)
         for j in range(width):
-            total += max(a[r, j], 0.0) * net.out[j]
+            total += max(a[r, j], 0.0) * last[j]
         out[r] = total
 
 
