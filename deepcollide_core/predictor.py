@@ -98,6 +98,7 @@ class Predictor:
         self.upper = np.asarray(manifest.joint_limits.upper, dtype=np.float64)
         if self.lower.shape != (self.dof,) or self.upper.shape != (self.dof,):
             raise IncompatibleModel(f"model {model_id}: joint limits do not match dof {self.dof}")
+        self._accepted = (self.lower - LIMIT_TOLERANCE, self.upper + LIMIT_TOLERANCE)
         if model.dof != self.dof:
             raise IncompatibleModel(
                 f"model {model_id}: the network takes {model.dof} joints, the manifest {self.dof}"
@@ -189,24 +190,27 @@ class Predictor:
             raise InvalidInput(
                 f"configurations must have shape (n, {self.dof}) with n >= 1, got {array.shape}"
             )
+        self._check_limits(array)
+        return array.astype(np.float32)
+
+    def _check_limits(self, array: np.ndarray) -> None:
+        """`InvalidInput` naming the first entry of `array` (…, dof) that is not a finite
+        number inside its joint's limits."""
+        low, high = self._accepted
         # One pass for the usual case: NaN and ±inf fail a comparison too, so only a bad
         # request pays for telling them apart.
-        if (
-            (array >= self.lower - LIMIT_TOLERANCE) & (array <= self.upper + LIMIT_TOLERANCE)
-        ).all():
-            return array.astype(np.float32)
-        bad = ~np.isfinite(array)
+        if ((array >= low) & (array <= high)).all():
+            return
+        rows = array.reshape(-1, self.dof)
+        bad = ~np.isfinite(rows)
         if bad.any():
             row, joint = np.argwhere(bad)[0]
             raise InvalidInput(f"configurations[{row}][{joint}] is not a finite number")
-        outside = (array < self.lower - LIMIT_TOLERANCE) | (array > self.upper + LIMIT_TOLERANCE)
-        if outside.any():
-            row, joint = np.argwhere(outside)[0]
-            raise InvalidInput(
-                f"configurations[{row}][{joint}] = {array[row, joint]:.6g} is outside joint "
-                f"{joint}'s limits [{self.lower[joint]:.6g}, {self.upper[joint]:.6g}] (radians)"
-            )
-        return array.astype(np.float32)
+        row, joint = np.argwhere((rows < low) | (rows > high))[0]
+        raise InvalidInput(
+            f"configurations[{row}][{joint}] = {rows[row, joint]:.6g} is outside joint "
+            f"{joint}'s limits [{self.lower[joint]:.6g}, {self.upper[joint]:.6g}] (radians)"
+        )
 
     def predict_proba(
         self, q: Any, *, validated: bool = False, margined: bool = False
@@ -265,7 +269,7 @@ class Predictor:
             raise InvalidInput(
                 f"segments must have shape (m, 2, {self.dof}) with m >= 1, got {array.shape}"
             )
-        self.validate(array.reshape(-1, self.dof))  # endpoints in limits ⇒ every point is
+        self._check_limits(array)  # endpoints in limits ⇒ every point is
         cut = self.threshold_for(safety, threshold)
         uncertified = None if safety is None else self.uncertified_terms(safety)
         module = self.safety_module if safety is not None else self.module
