@@ -169,7 +169,7 @@ class Predictor:
         if self._stale_certificate:
             raise InvalidInput(
                 f"model {self.model_id} cannot answer safety {safety}: its levels were certified "
-                "on an earlier serving pass (before pairs proved free answered free); retrain it "
+                "on an earlier serving pass (an older settling rule of the mid-phase); retrain it "
                 "(the same request) to certify them on the pass that serves"
             )
 
