@@ -396,10 +396,11 @@ class PairLayout(nn.Module):
         sphere (the broadphase's test, `_object_candidates`): its pair's position in the m
         and its index in `part_*`."""
         index = self.object_pair_of[link, obstacle]
-        count = torch.where(index >= 0, self.pair_part_count[index.clamp(min=0)], 0)
+        known = index.clamp(min=0)  # −1: a pair that never meets, with no parts
+        count = torch.where(index >= 0, self.pair_part_count[known], 0)
         pair = torch.repeat_interleave(torch.arange(len(index), device=index.device), count)
         first = torch.cumsum(count, 0) - count  # each pair's first entry among the expanded
-        entry = self.pair_part_start[index.clamp(min=0)][pair] + (
+        entry = self.pair_part_start[known][pair] + (
             torch.arange(len(pair), device=index.device) - first[pair]
         )
         part = self.part_pairs[entry, 1]

@@ -701,8 +701,7 @@ def _settle(
     types = t.link_type
     proven = False
     count = 0
-    # Arrays read out of the tables once: each read of a field in the loop would take and
-    # release a reference (two atomic operations) every iteration.
+    # The loop's arrays, read out of the tables and the workspace once.
     flat_pairs, flat_reach2, flat_margin = t.flat_pairs, t.flat_reach2, t.flat_margin
     outer_reach, part_radius, obstacle_radius = t.outer_reach, t.part_radius, t.obstacle_radius
     has_bounds = t.has_bounds
