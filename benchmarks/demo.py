@@ -19,10 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import statistics
 import sys
-import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +29,7 @@ from local_service import running_service
 from deepcollide_core.sampling import uniform
 from deepcollide_core.scene import Scene
 from deepcollide_core.simulation import CollisionWorld
+from deepcollide_core.timing import median_seconds
 from service.client import DeepCollideClient
 
 REQUEST = {
@@ -45,16 +43,6 @@ README_EXAMPLES = np.array([[0.0] * 14, [0, -0.5, 0, 1, 0, 0, 0] * 2])
 """The README's curl example: both arms upright (they collide here), then a free pose."""
 HTTP_REPEATS = 5
 PYBULLET_REPEATS = 3
-
-
-def median_seconds(run: Callable[[], object], repeats: int) -> float:
-    """Median wall time of `repeats` calls (the caller has warmed `run` up already)."""
-    times = []
-    for _ in range(repeats):
-        began = time.perf_counter()
-        run()
-        times.append(time.perf_counter() - began)
-    return statistics.median(times)
 
 
 def main(argv: list[str] | None = None) -> int:

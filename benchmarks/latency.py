@@ -27,12 +27,11 @@ import cProfile
 import json
 import os
 import pstats
-import statistics
 import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from contextlib import contextmanager
 from functools import partial
 from pathlib import Path
@@ -55,6 +54,7 @@ from deepcollide_core.registry import Registry
 from deepcollide_core.sampling import uniform
 from deepcollide_core.simulation import CollisionWorld, LabelOptions
 from deepcollide_core.spec import DEFAULT_MODEL_KIND, TrainingRequest, resolve_scene
+from deepcollide_core.timing import median_seconds
 from deepcollide_core.training import fit_model
 from deepcollide_core.training.context import FitContext
 
@@ -67,6 +67,8 @@ KINDS = {
     "spheres": {"kind": "spheres", "params": {}},
 }
 BATCHES = (1, 20, 5_000)
+WARMUP_CALLS = 5
+"""Untimed calls before each timed batch size: the first pay for allocation and caches."""
 
 
 @contextmanager
@@ -82,17 +84,6 @@ def busy_core(active: bool) -> Iterator[None]:
     finally:
         process.terminate()
         process.wait()
-
-
-def median_seconds(call: Callable[[], Any], repeats: int, warmup: int = 5) -> float:
-    for _ in range(warmup):
-        call()
-    samples = []
-    for _ in range(repeats):
-        began = time.perf_counter()
-        call()
-        samples.append(time.perf_counter() - began)
-    return statistics.median(samples)
 
 
 def model_ids(registry: Registry, train: int) -> dict[str, str]:
@@ -131,7 +122,9 @@ def library_rows(registry: Registry, ids: dict[str, str], q: np.ndarray) -> list
                 for batch in BATCHES:
                     rows_q = q[:batch]
                     repeats = 200 if batch < 100 else 7
-                    seconds = median_seconds(partial(predictor.predict_proba, rows_q), repeats)
+                    seconds = median_seconds(
+                        partial(predictor.predict_proba, rows_q), repeats, warmup=WARMUP_CALLS
+                    )
                     rows.append(
                         {
                             "kind": kind,
@@ -170,7 +163,9 @@ def verified_rows(registry: Registry, model_id: str, q: np.ndarray) -> dict[str,
     out: dict[str, float] = {"pybullet_us_per_config": pybullet_us}
     for batch in (20, 5_000):
         chunk = rows[:batch]
-        seconds = median_seconds(partial(answer, chunk), 100 if batch < 100 else 5)
+        seconds = median_seconds(
+            partial(answer, chunk), 100 if batch < 100 else 5, warmup=WARMUP_CALLS
+        )
         out[f"us_per_config_batch{batch}"] = seconds / batch * 1e6
     full = predictor.decide(rows.astype(np.float32), predictor.predict_proba(rows), 0.5, True)
     out["agreement"] = float(np.mean(full.collision == truth))

@@ -8,7 +8,6 @@ the traceback. Timings are warm and repeated, and name their batch size and thre
 from __future__ import annotations
 
 import json
-import statistics
 import sys
 import time
 import traceback
@@ -47,6 +46,7 @@ from deepcollide_core.spheres import (
     fit_sphere_model,
     write_fit,
 )
+from deepcollide_core.timing import median_seconds
 from deepcollide_core.uploads import check_upload, complete_request
 
 __all__ = [
@@ -340,13 +340,7 @@ def train(
 
 def warm_seconds(run: Callable[[], object], repeats: int) -> float:
     """Median wall time of `repeats` calls of `run`, after one untimed warm-up call."""
-    run()
-    times = []
-    for _ in range(repeats):
-        began = time.perf_counter()
-        run()
-        times.append(time.perf_counter() - began)
-    return statistics.median(times)
+    return median_seconds(run, repeats, warmup=1)
 
 
 @app.command()

@@ -23,7 +23,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[2]
 CORE = ROOT / "deepcollide_core"
 CORE_LAYERS: list[set[str]] = [
-    {"errors", "types", "segments"},
+    {"errors", "types", "segments", "timing"},
     {"rotations"},
     {"urdf", "scene", "kinematics", "progress", "geometry", "meshfiles"},
     {"cells", "spec", "manifest", "decision"},
