@@ -12,7 +12,7 @@ from redis import Redis
 from deepcollide_core.pipeline import run_training
 from deepcollide_core.predictor import Predictor
 from deepcollide_core.registry import Registry
-from tests.helpers import TinyModel, flushed_database, redis_url, tiny_request
+from tests.helpers import WORKER_REDIS_URL, TinyModel, flushed_database, tiny_request
 
 
 @pytest.fixture(scope="session")
@@ -40,5 +40,5 @@ def no_deepcollide_environment(monkeypatch: pytest.MonkeyPatch) -> None:
 @pytest.fixture
 def worker_redis() -> Iterator[Redis]:
     """The database of the worker and job-backend tests, flushed before and after."""
-    with flushed_database(redis_url("worker")) as client:
+    with flushed_database(WORKER_REDIS_URL) as client:
         yield client

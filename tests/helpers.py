@@ -251,6 +251,10 @@ def redis_url(suite: str) -> str:
     return f"{REDIS_SERVER}/{REDIS_DB[suite]}"
 
 
+WORKER_REDIS_URL = redis_url("worker")
+"""The database of the worker and job-backend suites (`worker_redis` flushes it around a test)."""
+
+
 def skip_unless_ci(reason: str) -> NoReturn:
     """Skip a test whose service (Redis, redis-server) is missing, but fail it in CI: a CI run
     that skipped the queue tests would pass without testing the queue. CI sets `CI=true`."""

@@ -24,8 +24,8 @@ from service.jobs import (
 )
 from service.settings import JobPolicy
 from tests.helpers import (
+    WORKER_REDIS_URL,
     free_port,
-    redis_url,
     run_worker,
     tiny_request,
     unique_queue,
@@ -34,7 +34,6 @@ from tests.helpers import (
 pytestmark = pytest.mark.timeout(300)
 
 NO_RETRY = JobPolicy(retries=0)
-REDIS_URL = redis_url("worker")
 
 
 def wait_until_done(backend: InProcessJobBackend, job_id: str, timeout_s: float) -> list[JobInfo]:
@@ -106,7 +105,7 @@ def test_in_process_close_finishes_the_running_job_and_fails_the_queued(tmp_path
 @pytest.mark.slow
 def test_rq_backend_submit_worker_finished(worker_redis: Redis, tmp_path: Path) -> None:
     queue = unique_queue()
-    backend = RQJobBackend(REDIS_URL, queue, policy=NO_RETRY, registry_root=tmp_path)
+    backend = RQJobBackend(WORKER_REDIS_URL, queue, policy=NO_RETRY, registry_root=tmp_path)
     request = tiny_request()
     try:
         job_id = backend.submit(request)
@@ -114,7 +113,7 @@ def test_rq_backend_submit_worker_finished(worker_redis: Redis, tmp_path: Path) 
         queued = backend.get(job_id)
         assert (queued.status, queued.model_id, queued.progress) == ("queued", request.model_id, 0)
 
-        run_worker(tmp_path, queue, redis=REDIS_URL)
+        run_worker(tmp_path, queue, redis=WORKER_REDIS_URL)
 
         assert backend.queued_count() == 0
         assert backend.get(job_id) == JobInfo(
@@ -135,25 +134,25 @@ def test_rq_backend_submit_worker_finished(worker_redis: Redis, tmp_path: Path) 
 @pytest.mark.slow
 def test_rq_backend_follows_a_fan_out_to_its_final_job(worker_redis: Redis, tmp_path: Path) -> None:
     queue = unique_queue()
-    backend = RQJobBackend(REDIS_URL, queue, policy=NO_RETRY)
+    backend = RQJobBackend(WORKER_REDIS_URL, queue, policy=NO_RETRY)
     request = tiny_request(train=1200, test=100, calibration=0)  # chunks: 2 train, 1 test
     small_chunks = {"DEEPCOLLIDE_CHUNK_SIZE": "1000"}
     try:
         job_id = backend.submit(request)
         run_worker(
-            tmp_path, queue, "--max-jobs", "1", env=small_chunks, redis=REDIS_URL
+            tmp_path, queue, "--max-jobs", "1", env=small_chunks, redis=WORKER_REDIS_URL
         )  # the parent fans out
         labeling = backend.get(job_id)
         assert (labeling.status, labeling.stage, labeling.progress) == ("started", "labeling", 0.0)
         assert backend.queued_count() == 0  # chunk jobs wait on their own queue
 
         run_worker(
-            tmp_path, queue, "--max-jobs", "1", env=small_chunks, redis=REDIS_URL
+            tmp_path, queue, "--max-jobs", "1", env=small_chunks, redis=WORKER_REDIS_URL
         )  # one chunk of three
         one_third = backend.get(job_id)
         assert one_third.status == "started" and 0.0 < one_third.progress < 0.5
 
-        run_worker(tmp_path, queue, env=small_chunks, redis=REDIS_URL)
+        run_worker(tmp_path, queue, env=small_chunks, redis=WORKER_REDIS_URL)
         assert backend.get(job_id) == JobInfo(
             job_id=job_id, status="finished", stage="done", progress=1.0, model_id=request.model_id
         )
@@ -166,11 +165,11 @@ def test_rq_backend_reports_a_failed_job_with_its_error(
     worker_redis: Redis, tmp_path: Path
 ) -> None:
     queue = unique_queue()
-    backend = RQJobBackend(REDIS_URL, queue, policy=NO_RETRY)
+    backend = RQJobBackend(WORKER_REDIS_URL, queue, policy=NO_RETRY)
     (tmp_path / "scenes").write_text("a file where the registry's scenes directory belongs")
     try:
         job_id = backend.submit(tiny_request())
-        run_worker(tmp_path, queue, redis=REDIS_URL)
+        run_worker(tmp_path, queue, redis=WORKER_REDIS_URL)
         info = backend.get(job_id)
     finally:
         backend.close()
@@ -179,7 +178,7 @@ def test_rq_backend_reports_a_failed_job_with_its_error(
 
 
 def test_rq_backend_maps_canceled_and_lost_jobs_to_failed(worker_redis: Redis) -> None:
-    backend = RQJobBackend(REDIS_URL, unique_queue(), policy=NO_RETRY)
+    backend = RQJobBackend(WORKER_REDIS_URL, unique_queue(), policy=NO_RETRY)
     try:
         canceled = backend.submit(tiny_request())
         Job.fetch(canceled, connection=worker_redis).cancel()
@@ -198,7 +197,7 @@ def test_rq_backend_enqueues_the_job_policy(worker_redis: Redis) -> None:
     policy = JobPolicy(timeout_s=77, result_ttl_s=88, failure_ttl_s=99, retries=2,
                        retry_intervals_s=[3, 5])  # fmt: skip
     queue = unique_queue()
-    backend = RQJobBackend(REDIS_URL, queue, policy=policy)
+    backend = RQJobBackend(WORKER_REDIS_URL, queue, policy=policy)
     try:
         job = Job.fetch(backend.submit(tiny_request()), connection=worker_redis)
     finally:
@@ -244,7 +243,7 @@ def test_gpu_worthy_jobs_go_to_the_gpu_queue_and_only_gpu_workers_take_them(
     a CPU worker leaves it there; a worker with `DEEPCOLLIDE_DEVICE=auto` (a GPU worker that
     finds no GPU here) serves that queue and records the device it trained on."""
     queue = unique_queue()
-    backend = RQJobBackend(REDIS_URL, queue, policy=NO_RETRY, gpu_min_train_rows=200)
+    backend = RQJobBackend(WORKER_REDIS_URL, queue, policy=NO_RETRY, gpu_min_train_rows=200)
     worthy = tiny_request(seed=41)  # the paper's network, 200 train rows
     small = tiny_request(train=100, seed=42)
     try:
@@ -254,11 +253,11 @@ def test_gpu_worthy_jobs_go_to_the_gpu_queue_and_only_gpu_workers_take_them(
         assert backend.queued_count() == 2
         assert backend.job_for_model(worthy.model_id) == backend.get(ids["worthy"])
 
-        run_worker(tmp_path, queue, redis=REDIS_URL)  # a CPU worker
+        run_worker(tmp_path, queue, redis=WORKER_REDIS_URL)  # a CPU worker
         assert backend.get(ids["small"]).status == "finished"
         assert backend.get(ids["worthy"]).status == "queued"
 
-        run_worker(tmp_path, queue, redis=REDIS_URL, env={"DEEPCOLLIDE_DEVICE": "auto"})
+        run_worker(tmp_path, queue, redis=WORKER_REDIS_URL, env={"DEEPCOLLIDE_DEVICE": "auto"})
         assert backend.get(ids["worthy"]).status == "finished"
         training = Registry(tmp_path).get_manifest(worthy.model_id).training
         assert training["device"] == ("cuda" if torch.cuda.is_available() else "cpu")

@@ -13,33 +13,24 @@ from rq.job import Job, JobStatus
 
 from deepcollide_core.pipeline import run_training
 from deepcollide_core.registry import Registry
-from tests.helpers import (
-    redis_url,
-    run_worker,
-    tiny_request,
-    unique_queue,
-)
+from tests.helpers import WORKER_REDIS_URL, run_worker, tiny_request
 from worker.jobs import MetaProgress, train
 from worker.settings import chunk_queue_name
 
 pytestmark = pytest.mark.timeout(300)
 
-REDIS_URL = redis_url("worker")
-
 
 @pytest.mark.slow
 def test_burst_worker_trains_and_its_parent_stays_torch_free(
-    worker_redis: Redis, tmp_path: Path
+    worker_queue: Queue, tmp_path: Path
 ) -> None:
-    queue_name = unique_queue()
-    queue = Queue(queue_name, connection=worker_redis)
     request = tiny_request()
-    train = queue.enqueue(
+    train = worker_queue.enqueue(
         "worker.jobs.train", request.model_dump_json(), meta={"model_id": request.model_id}
     )
-    probe = queue.enqueue("tests.worker.jobs.torch_in_worker_parent")
+    probe = worker_queue.enqueue("tests.worker.jobs.torch_in_worker_parent")
 
-    run_worker(tmp_path, queue_name, redis=REDIS_URL)
+    run_worker(tmp_path, worker_queue.name, redis=WORKER_REDIS_URL)
 
     train.refresh()
     assert train.get_status() == JobStatus.FINISHED, train.latest_result()
@@ -55,13 +46,12 @@ def test_burst_worker_trains_and_its_parent_stays_torch_free(
 
 @pytest.mark.slow
 def test_large_request_fans_out_and_trains_the_same_model(
-    worker_redis: Redis, tmp_path: Path
+    worker_queue: Queue, worker_redis: Redis, tmp_path: Path
 ) -> None:
-    queue_name = unique_queue()
-    queue = Queue(queue_name, connection=worker_redis)
+    queue_name = worker_queue.name
     # chunks: train 0–1000, 1000–1200; test 0–100; calibration 0–800
     request = tiny_request(train=1200, test=100, calibration=800)
-    parent = queue.enqueue(
+    parent = worker_queue.enqueue(
         "worker.jobs.train",
         request.model_dump_json(),
         1000,
@@ -69,7 +59,8 @@ def test_large_request_fans_out_and_trains_the_same_model(
         meta={"model_id": request.model_id, "retries": 2},
     )
 
-    run_worker(tmp_path, queue_name, "--max-jobs", "1", redis=REDIS_URL)  # the parent fans out
+    # The first job, the parent, fans out.
+    run_worker(tmp_path, queue_name, "--max-jobs", "1", redis=WORKER_REDIS_URL)
     parent.refresh()
     assert parent.get_status() == JobStatus.FINISHED
     chunk_ids = parent.meta["chunk_job_ids"]
@@ -81,7 +72,7 @@ def test_large_request_fans_out_and_trains_the_same_model(
     for job in [*Job.fetch_many(chunk_ids, connection=worker_redis), final]:
         assert job is not None and job.timeout == 321 and job.retries_left == 2
 
-    run_worker(tmp_path, queue_name, redis=REDIS_URL)
+    run_worker(tmp_path, queue_name, redis=WORKER_REDIS_URL)
     final.refresh()
     assert final.get_status() == JobStatus.FINISHED, final.latest_result()
     assert final.return_value() == request.model_id
@@ -102,8 +93,10 @@ def test_large_request_fans_out_and_trains_the_same_model(
         assert torch.equal(tensors[name], expected[name]), name
 
 
-def test_meta_progress_writes_stage_changes_and_throttles_the_rest(worker_redis: Redis) -> None:
-    job = Queue(unique_queue(), connection=worker_redis).enqueue("worker.jobs.train", "{}")
+def test_meta_progress_writes_stage_changes_and_throttles_the_rest(
+    worker_queue: Queue, worker_redis: Redis
+) -> None:
+    job = worker_queue.enqueue("worker.jobs.train", "{}")
     report = MetaProgress(job, interval_s=60.0)
 
     def stored() -> tuple[str, float]:

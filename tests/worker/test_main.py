@@ -11,16 +11,9 @@ from pathlib import Path
 import pytest
 from redis import Redis
 
-from tests.helpers import (
-    REPO_ROOT,
-    redis_url,
-    run_worker,
-    unique_queue,
-)
+from tests.helpers import REPO_ROOT, WORKER_REDIS_URL, run_worker, unique_queue
 
 pytestmark = pytest.mark.timeout(300)
-
-REDIS_URL = redis_url("worker")
 
 
 def test_worker_modules_do_not_import_torch() -> None:
@@ -50,5 +43,5 @@ def test_burst_worker_on_empty_queues_exits_promptly(worker_redis: Redis, tmp_pa
     # RQ's own 60 s command poll made about every other exit wait a minute (PUBSUB_POLL_S).
     for _ in range(3):
         started = time.perf_counter()
-        run_worker(tmp_path, unique_queue(), redis=REDIS_URL)
+        run_worker(tmp_path, unique_queue(), redis=WORKER_REDIS_URL)
         assert time.perf_counter() - started < 30  # well before RQ's 60 s poll
