@@ -50,6 +50,10 @@ REDIS_DB = {"worker": 7, "e2e": 10, "sweeps": 11, "service": 12, "fault": 13, "c
 DEAD_REDIS_URL = "redis://127.0.0.1:1/0"
 """Nothing listens on port 1: every connection is refused at once."""
 API_KEY = "test-key-7f3a9c"
+NPY_MEDIA_TYPE = "application/x-npy"
+"""The binary body type, spelled out here: the API's contract, not the service's constant."""
+UNKNOWN_MODEL = "m-0000000000000000"
+"""A well-formed model id that no test registry holds."""
 TETRAHEDRON = b"v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 2 3\nf 1 2 4\nf 1 3 4\nf 2 3 4\n"
 """The smallest mesh PyBullet collides: an OBJ of one convex piece, four triangles."""
 WORKER_TIMEOUT_S = 240

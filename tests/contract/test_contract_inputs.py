@@ -28,7 +28,15 @@ from tests.fault.processes import (
     registry_copy,
     service,
 )
-from tests.helpers import API_KEY, REPO_ROOT, TinyModel, Unpickled, npy, tiny_request
+from tests.helpers import (
+    API_KEY,
+    REPO_ROOT,
+    UNKNOWN_MODEL,
+    TinyModel,
+    Unpickled,
+    npy,
+    tiny_request,
+)
 
 pytestmark = pytest.mark.timeout(240)
 
@@ -36,7 +44,6 @@ MiB = 1024 * 1024
 MAX_BATCH = 1024
 JSON = b"Content-Type: application/json"
 NPY = b"Content-Type: application/x-npy"
-UNKNOWN_MODEL = "m-0000000000000000"
 
 
 @pytest.fixture(scope="module")

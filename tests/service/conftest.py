@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import shutil
 from collections.abc import Iterator
+from pathlib import Path
 
 import pytest
 from fastapi.testclient import TestClient
@@ -25,3 +27,12 @@ def client(tiny_model: TinyModel) -> Iterator[TestClient]:
 @pytest.fixture
 def model_id(tiny_model: TinyModel) -> str:
     return tiny_model.model_id
+
+
+@pytest.fixture
+def writable_root(tiny_model: TinyModel, tmp_path: Path) -> Path:
+    """A private copy of the tiny model's registry, for a test that deletes, rewrites or adds
+    models (the session's own registry stays read only)."""
+    root = tmp_path / "registry"
+    shutil.copytree(tiny_model.root, root)
+    return root

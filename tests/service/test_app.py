@@ -6,14 +6,13 @@ import re
 
 from fastapi.testclient import TestClient
 
-NPY = "application/x-npy"
-UNKNOWN_MODEL = "m-0000000000000000"
+from tests.helpers import NPY_MEDIA_TYPE
 
 
 def test_openapi_documents_both_predict_bodies(client: TestClient) -> None:
     schema = client.get("/openapi.json").json()
     body = schema["paths"]["/predict"]["post"]["requestBody"]["content"]
-    assert set(body) == {"application/json", NPY}
+    assert set(body) == {"application/json", NPY_MEDIA_TYPE}
     for path in ("/scenes", "/jobs/{job_id}", "/models/{model_id}/metrics", "/readyz"):
         assert path in schema["paths"]
 
@@ -37,7 +36,7 @@ def test_openapi_lists_the_query_parameters_of_the_binary_bodies(client: TestCli
         query = {p["name"]: p for p in operation["parameters"] if p["in"] == "query"}
         assert set(query) == names, path
         assert "required there" in query["model_id"]["description"]
-        assert NPY in operation["requestBody"]["content"]
+        assert NPY_MEDIA_TYPE in operation["requestBody"]["content"]
     gradient = paths["/predict"]["post"]["requestBody"]["content"]["application/json"]
     assert "return_gradient" in gradient["schema"]["properties"]
 

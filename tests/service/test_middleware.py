@@ -6,12 +6,15 @@ from __future__ import annotations
 import asyncio
 import json
 import time
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 
+import httpx
 import numpy as np
+from fastapi.testclient import TestClient
 
 from service.app import create_app
 from tests.helpers import (
+    NPY_MEDIA_TYPE,
     TinyModel,
     asgi_client,
     held_body,
@@ -20,8 +23,15 @@ from tests.helpers import (
     settings_for,
 )
 
-NPY = "application/x-npy"
-UNKNOWN_MODEL = "m-0000000000000000"
+
+def post_npy(client: TestClient, model_id: str, content: bytes | Iterable[bytes]) -> httpx.Response:
+    """A binary `/predict` request: `content` as bytes (Content-Length sent) or as chunks."""
+    return client.post(
+        "/predict",
+        content=content,
+        params={"model_id": model_id},
+        headers={"content-type": NPY_MEDIA_TYPE},
+    )
 
 
 def test_bodies_over_the_limit_are_413_with_and_without_content_length(
@@ -30,9 +40,7 @@ def test_bodies_over_the_limit_are_413_with_and_without_content_length(
     limit = 64 * 1024
     with serve(settings_for(tiny_model.root, max_body_bytes=limit)) as client:
         big = npy(np.zeros((limit // 56 + 10, 7)))
-        sized = client.post(
-            "/predict", content=big, params={"model_id": model_id}, headers={"content-type": NPY}
-        )
+        sized = post_npy(client, model_id, big)
         assert sized.status_code == 413
         assert "detail" in sized.json()
 
@@ -40,12 +48,7 @@ def test_bodies_over_the_limit_are_413_with_and_without_content_length(
             for start in range(0, len(big), 8192):
                 yield big[start : start + 8192]
 
-        chunked = client.post(
-            "/predict",
-            content=chunks(),
-            params={"model_id": model_id},
-            headers={"content-type": NPY},
-        )
+        chunked = post_npy(client, model_id, chunks())
         assert chunked.status_code == 413
         assert "detail" in chunked.json()
         scenes = client.post(
@@ -55,9 +58,7 @@ def test_bodies_over_the_limit_are_413_with_and_without_content_length(
         )
         assert scenes.status_code == 413
         small = npy(np.zeros((4, 7)))
-        ok = client.post(
-            "/predict", content=small, params={"model_id": model_id}, headers={"content-type": NPY}
-        )
+        ok = post_npy(client, model_id, small)
         assert ok.status_code == 200
 
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import shutil
 import time
 from pathlib import Path
 
@@ -12,15 +11,12 @@ from fastapi.testclient import TestClient
 from deepcollide_core.predictor import Predictor
 from deepcollide_core.registry import MANIFEST_FILE
 from tests.helpers import (
-    TinyModel,
+    UNKNOWN_MODEL,
     configurations,
     serve,
     settings_for,
     tiny_request,
 )
-
-NPY = "application/x-npy"
-UNKNOWN_MODEL = "m-0000000000000000"
 
 
 def test_models_list_read_and_metrics(
@@ -52,13 +48,10 @@ def test_models_list_read_and_metrics(
 
 
 def test_delete_removes_the_model_and_unloads_it(
-    tiny_model: TinyModel, tmp_path: Path, tiny_predictor: Predictor
+    writable_root: Path, model_id: str, tiny_predictor: Predictor
 ) -> None:
-    root = tmp_path / "registry"
-    shutil.copytree(tiny_model.root, root)
-    model_id = tiny_model.model_id
     q = configurations(tiny_predictor, 3).tolist()
-    with serve(settings_for(root)) as client:
+    with serve(settings_for(writable_root)) as client:
         assert client.post("/predict", json={"model_id": model_id, "configurations": q}).is_success
         assert client.delete(f"/models/{model_id}").json() == {
             "model_id": model_id,
@@ -72,11 +65,9 @@ def test_delete_removes_the_model_and_unloads_it(
 
 
 def test_manifests_keep_what_they_hold_and_refuse_other_versions(
-    tiny_model: TinyModel, tmp_path: Path, tiny_predictor: Predictor
+    writable_root: Path, model_id: str, tiny_predictor: Predictor
 ) -> None:
-    root = tmp_path / "registry"
-    shutil.copytree(tiny_model.root, root)
-    model_id = tiny_model.model_id
+    root = writable_root
     path = root / "models" / model_id / MANIFEST_FILE
     written = json.loads(path.read_text())
     old = {k: v for k, v in written.items() if k != "schema_version"} | {"note": {"by": "hand"}}
@@ -96,12 +87,10 @@ def test_manifests_keep_what_they_hold_and_refuse_other_versions(
 
 
 def test_a_reserved_model_id_answers_pending_with_its_job_until_published(
-    tiny_model: TinyModel, tmp_path: Path
+    writable_root: Path,
 ) -> None:
-    root = tmp_path / "registry"
-    shutil.copytree(tiny_model.root, root)
     request = tiny_request(seed=31).model_dump(mode="json")
-    with serve(settings_for(root)) as client:
+    with serve(settings_for(writable_root)) as client:
         created = client.post("/scenes", json=request).json()
         pending = client.get(f"/models/{created['model_id']}")
         assert pending.status_code == 202, pending.text
@@ -116,4 +105,4 @@ def test_a_reserved_model_id_answers_pending_with_its_job_until_published(
         published = client.get(f"/models/{created['model_id']}")
         assert published.status_code == 200
         assert published.json()["job_id"] == created["job_id"]
-        assert client.get("/models/m-0000000000000000").status_code == 404
+        assert client.get(f"/models/{UNKNOWN_MODEL}").status_code == 404

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import asyncio
 import io
-import shutil
 from pathlib import Path
 from typing import Any
 
@@ -17,6 +16,8 @@ from fastapi.testclient import TestClient
 from deepcollide_core.predictor import Predictor
 from service.app import create_app
 from tests.helpers import (
+    NPY_MEDIA_TYPE,
+    UNKNOWN_MODEL,
     TinyModel,
     Unpickled,
     clone_model,
@@ -27,9 +28,6 @@ from tests.helpers import (
     serve,
     settings_for,
 )
-
-NPY = "application/x-npy"
-UNKNOWN_MODEL = "m-0000000000000000"
 
 
 def test_json_and_binary_predictions_agree_with_the_predictor(
@@ -61,7 +59,7 @@ def test_json_and_binary_predictions_agree_with_the_predictor(
             "/predict",
             content=npy(array),
             params={"model_id": model_id, "return_probabilities": "true", "device": "cpu"},
-            headers={"content-type": NPY},
+            headers={"content-type": NPY_MEDIA_TYPE},
         )
         assert binary.status_code == 200, binary.text
         assert binary.json()["collision"] == answer["collision"]
@@ -100,7 +98,7 @@ def test_auto_device_and_missing_cuda(
         "/predict",
         content=npy(np.asarray(q)),
         params={"model_id": model_id, "device": "cuda"},
-        headers={"content-type": NPY},
+        headers={"content-type": NPY_MEDIA_TYPE},
     )
     assert detail_of(binary)[0]["loc"] == ["query", "device"]
 
@@ -191,7 +189,7 @@ def test_batch_size_cap_and_unknown_model(client: TestClient, model_id: str) -> 
         "/predict",
         content=npy(np.zeros((501, 7))),
         params={"model_id": model_id},
-        headers={"content-type": NPY},
+        headers={"content-type": NPY_MEDIA_TYPE},
     )
     assert detail_of(binary)[0]["type"] == "too_long"
     unknown = client.post("/predict", json={"model_id": UNKNOWN_MODEL, "configurations": [[0.0]]})
@@ -245,7 +243,7 @@ def test_bad_binary_requests_are_422(
         "/predict",
         content=payload,
         params={"model_id": model_id, **params},
-        headers={"content-type": NPY},
+        headers={"content-type": NPY_MEDIA_TYPE},
     )
     assert detail_of(response)[0]["type"] == error_type
 
@@ -260,7 +258,7 @@ def test_pickled_arrays_are_refused_without_unpickling(
         "/predict",
         content=buffer.getvalue(),
         params={"model_id": model_id},
-        headers={"content-type": NPY},
+        headers={"content-type": NPY_MEDIA_TYPE},
     )
     assert "pickle" in detail_of(response)[0]["msg"].lower()
     assert not marker.exists()
@@ -283,7 +281,7 @@ def test_concurrent_requests_are_batched_and_each_gets_its_own_answer(
                             "/predict",
                             content=npy(q),
                             params={"model_id": model_id, "return_probabilities": "true"},
-                            headers={"content-type": NPY},
+                            headers={"content-type": NPY_MEDIA_TYPE},
                         )
                     return await http.post(
                         "/predict",
@@ -318,12 +316,11 @@ def test_concurrent_requests_are_batched_and_each_gets_its_own_answer(
 
 
 def test_a_reloaded_model_gets_a_batcher_bound_to_it(
-    tiny_model: TinyModel, tmp_path: Path, tiny_predictor: Predictor
+    tiny_model: TinyModel, writable_root: Path, tiny_predictor: Predictor
 ) -> None:
     """With room for one tiny_predictor, alternating models evicts each in turn: the evicted one's
     batcher is retired with it and the reloaded tiny_predictor gets its own."""
-    root = tmp_path / "registry"
-    shutil.copytree(tiny_model.root, root)
+    root = writable_root
     other = "m-00000000000000c1"
     clone_model(root, tiny_model.model_id, other)
     q = configurations(tiny_predictor, 5, seed=4)
@@ -408,7 +405,7 @@ def test_gradient_is_refused_for_binary_bodies_with_the_reason(
         "/predict",
         content=npy(np.zeros((2, 7))),
         params={"model_id": model_id, "return_gradient": "true"},
-        headers={"content-type": NPY},
+        headers={"content-type": NPY_MEDIA_TYPE},
     )
     detail = detail_of(response)
     assert detail[0]["loc"] == ["query", "return_gradient"]

@@ -17,6 +17,7 @@ from deepcollide_core.predictor import Predictor
 from deepcollide_core.segments import SegmentAnswer
 from service.app import create_app
 from tests.helpers import (
+    NPY_MEDIA_TYPE,
     TinyModel,
     asgi_client,
     configurations,
@@ -27,7 +28,6 @@ from tests.helpers import (
     settings_for,
 )
 
-NPY = "application/x-npy"
 COMPUTE_THREAD = "predict"
 """Prefix of the app's compute threads (the executor behind the micro-batcher)."""
 SERIES = (
@@ -65,7 +65,9 @@ def compute_threads(monkeypatch: pytest.MonkeyPatch) -> list[str]:
 def post_predict(client: Any, model_id: str, q: np.ndarray, binary: bool) -> Any:
     if binary:
         params = {"model_id": model_id, "return_probabilities": "true"}
-        return client.post("/predict", content=npy(q), params=params, headers={"content-type": NPY})
+        return client.post(
+            "/predict", content=npy(q), params=params, headers={"content-type": NPY_MEDIA_TYPE}
+        )
     body = {"model_id": model_id, "configurations": q.tolist(), "return_probabilities": True}
     return client.post("/predict", json=body)
 

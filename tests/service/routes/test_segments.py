@@ -18,9 +18,17 @@ from deepcollide_core.predictor import Predictor
 from deepcollide_core.registry import MANIFEST_FILE
 from deepcollide_core.simulation import CollisionWorld
 from service.client import DeepCollideClient
-from tests.helpers import TinyModel, clone_model, detail_of, npy, one_arm_scene, serve, settings_for
+from tests.helpers import (
+    NPY_MEDIA_TYPE,
+    TinyModel,
+    clone_model,
+    detail_of,
+    npy,
+    one_arm_scene,
+    serve,
+    settings_for,
+)
 
-NPY = "application/x-npy"
 EXACT_MODEL = "m-00000000000000e1"
 """The tiny model with no verify band and one uncertified safety target: its verified answers
 are PyBullet's on every point."""
@@ -92,7 +100,7 @@ def test_a_segment_through_an_obstacle_collides_where_pybullet_first_reports_con
         "/predict/segments",
         content=npy(np.stack([np.stack(THROUGH_THE_BOX), np.stack(CLEAR)])),
         params={"model_id": EXACT_MODEL, "verify": "true", "resolution": str(RESOLUTION)},
-        headers={"content-type": NPY},
+        headers={"content-type": NPY_MEDIA_TYPE},
     )
     assert binary.status_code == 200, binary.text
     assert {k: v for k, v in binary.json().items() if k != "latency_ms"} == {
@@ -178,14 +186,14 @@ def test_non_finite_numbers_and_bad_options_are_422(http: TestClient) -> None:
         "/predict/segments",
         content=npy(np.full((1, 2, 7), np.nan)),
         params={"model_id": EXACT_MODEL},
-        headers={"content-type": NPY},
+        headers={"content-type": NPY_MEDIA_TYPE},
     )
     assert "not a finite number" in detail_of(binary)[0]["msg"]
     flat = http.post(
         "/predict/segments",
         content=npy(np.zeros((2, 7))),
         params={"model_id": EXACT_MODEL},
-        headers={"content-type": NPY},
+        headers={"content-type": NPY_MEDIA_TYPE},
     )
     assert "(m, 2, dof)" in detail_of(flat)[0]["msg"]
 
