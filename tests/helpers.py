@@ -18,7 +18,7 @@ import socket
 import subprocess
 import sys
 import uuid
-from collections.abc import AsyncIterator, Iterator
+from collections.abc import AsyncIterator, Iterator, Sequence
 from pathlib import Path
 from typing import Any, NamedTuple, NoReturn
 
@@ -39,6 +39,7 @@ from deepcollide_core.scene import BoxObstacle, Robot, Scene, SphereObstacle
 from deepcollide_core.spec import TrainingRequest
 from deepcollide_core.sweep import SweepRequest
 from service.app import create_app
+from service.batcher import MicroBatcher
 from service.settings import ServiceSettings
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -309,6 +310,22 @@ def run_worker(
     )
     assert process.returncode == 0, process.stderr
     return process
+
+
+async def submit_staggered(
+    batcher: MicroBatcher, inputs: Sequence[np.ndarray], delays: Sequence[float]
+) -> list[np.ndarray]:
+    """Each input submitted after its own delay, all concurrently, then the batcher closed:
+    the arrival orders and overlaps the batcher property tests draw. `delays` may be longer
+    than `inputs` (a drawn list of fixed size); the extra ones are unused."""
+
+    async def one(q: np.ndarray, delay: float) -> np.ndarray:
+        await asyncio.sleep(delay)
+        return (await batcher.submit(q)).values
+
+    answers = await asyncio.gather(*(one(q, d) for q, d in zip(inputs, delays, strict=False)))
+    await batcher.close()
+    return list(answers)
 
 
 async def held_body(body: bytes, release: asyncio.Event) -> AsyncIterator[bytes]:

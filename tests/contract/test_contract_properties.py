@@ -23,6 +23,7 @@ from hypothesis.extra.numpy import array_shapes, arrays
 from deepcollide_core.errors import InvalidInput
 from deepcollide_core.predictor import Predictor
 from service.batcher import MicroBatcher
+from tests.helpers import submit_staggered
 
 pytestmark = pytest.mark.timeout(240)
 
@@ -165,14 +166,7 @@ def test_micro_batched_answers_equal_the_unbatched_predictor(
             max_queue_requests=len(inputs),
             on_batch=lambda requests, configurations, seconds: formed.append(requests),
         )
-
-        async def one(q: np.ndarray, delay: float) -> np.ndarray:
-            await asyncio.sleep(delay)
-            return (await batcher.submit(q)).values
-
-        answers = await asyncio.gather(*(one(q, d) for q, d in zip(inputs, delays, strict=False)))
-        await batcher.close()
-        return list(answers)
+        return await submit_staggered(batcher, inputs, delays)
 
     with ThreadPoolExecutor(2) as executor:
         answers = asyncio.run(main(executor))

@@ -15,6 +15,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from service.batcher import BatcherClosed, BatcherFull, BatcherPool, MicroBatcher
+from tests.helpers import submit_staggered
 
 T = TypeVar("T")
 
@@ -257,14 +258,7 @@ def test_any_arrival_order_answers_each_request_with_its_own_rows(
 
     async def main(executor: ThreadPoolExecutor) -> list[np.ndarray]:
         batcher = make_batcher(score, executor, cap, 0.002, queue=100)
-
-        async def one(q: np.ndarray, delay: float) -> np.ndarray:
-            await asyncio.sleep(delay)
-            return (await batcher.submit(q)).values
-
-        answers = await asyncio.gather(*(one(q, d) for q, d in zip(inputs, delays, strict=False)))
-        await batcher.close()
-        return list(answers)
+        return await submit_staggered(batcher, inputs, delays)
 
     for q, answer in zip(inputs, run(main), strict=True):
         assert answer.shape == (len(q),)
