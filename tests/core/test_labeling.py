@@ -20,6 +20,15 @@ from deepcollide_core.spec import TrainingRequest, resolve_scene
 from tests.helpers import tiny_request, two_arm_scene
 
 
+def top_up_request(term_positives: int) -> TrainingRequest:
+    """The two-arm scene (several OR-terms) with a 1,000-row calibration split and no test
+    split, wanting `term_positives` positives per term: the request the top-up tests label."""
+    dataset = {"train": 10, "test": 0, "calibration": 1000, "term_positives": term_positives}
+    return TrainingRequest.model_validate(
+        {"scene": two_arm_scene().model_dump(), "dataset": dataset}
+    )
+
+
 def test_the_test_split_is_uniform_whatever_the_training_sampling() -> None:
     dataset = tiny_request().dataset.model_copy(update={"sampling": "rejection"})
     assert split_sampling(dataset, "train") == "rejection"
@@ -65,10 +74,7 @@ def test_pool_labels_equal_in_process_labels() -> None:
 
 
 def test_term_top_up_adds_calibration_stream_rows_for_the_short_terms_only() -> None:
-    dataset = {"train": 10, "test": 0, "calibration": 1000, "term_positives": 150}
-    request = TrainingRequest.model_validate(
-        {"scene": two_arm_scene().model_dump(), "dataset": dataset}
-    )
+    request = top_up_request(term_positives=150)
     scene = resolve_scene(request.scene)
     with Labeler(scene, label_options(request), workers=1) as labeler:
         split = labeler.rows(Rows.of(request.dataset, "calibration", 0, 1000))
@@ -96,10 +102,7 @@ def test_term_top_up_counts_only_the_configurations_that_count() -> None:
     """With `counts_for` (the model's unproven configurations, in the pipeline), only counting
     positives join a term's certification, and a short term is topped up until it has enough
     of those."""
-    dataset = {"train": 10, "test": 0, "calibration": 1000, "term_positives": 150}
-    request = TrainingRequest.model_validate(
-        {"scene": two_arm_scene().model_dump(), "dataset": dataset}
-    )
+    request = top_up_request(term_positives=150)
     scene = resolve_scene(request.scene)
 
     def counts_for(q: np.ndarray) -> np.ndarray:
@@ -136,10 +139,7 @@ def test_the_parts_of_a_top_up_label_disjoint_rows_within_their_share() -> None:
     """Two parts of the calibration stream (term margins fitted on one, certified on the
     other) label different chunks after the split, each at most half the cap, and each
     counts only its own positives: what one labels does not depend on the other's rows."""
-    dataset = {"train": 10, "test": 0, "calibration": 1000, "term_positives": 400}
-    request = TrainingRequest.model_validate(
-        {"scene": two_arm_scene().model_dump(), "dataset": dataset}
-    )
+    request = top_up_request(term_positives=400)
     scene = resolve_scene(request.scene)
     with Labeler(scene, label_options(request), workers=1) as labeler:
         split = labeler.rows(Rows.of(request.dataset, "calibration", 0, 1000))
