@@ -25,8 +25,7 @@ from tests.fault.processes import (
     ServiceProcess,
     chunked,
     raw_request,
-    registry_copy,
-    service,
+    service_on_copy,
 )
 from tests.helpers import (
     API_KEY,
@@ -51,14 +50,13 @@ def server(
     tiny_model: TinyModel, tmp_path_factory: pytest.TempPathFactory
 ) -> Iterator[ServiceProcess]:
     """The service as deployed: API key on, 1 MiB bodies, at most 1,024 configurations."""
-    workdir = tmp_path_factory.mktemp("contract-inputs")
-    root = registry_copy(tiny_model.root, workdir / "registry")
     env = {
         "DEEPCOLLIDE_API_KEY": API_KEY,
         "DEEPCOLLIDE_MAX_BODY_BYTES": str(MiB),
         "DEEPCOLLIDE_MAX_BATCH_CONFIGURATIONS": str(MAX_BATCH),
     }
-    with service(root, workdir, env) as running:
+    workdir = tmp_path_factory.mktemp("contract-inputs")
+    with service_on_copy(tiny_model.root, workdir, env) as running:
         yield running
 
 

@@ -206,6 +206,16 @@ def service(
         running.terminate()
 
 
+@contextlib.contextmanager
+def service_on_copy(
+    source: Path, workdir: Path, env: Mapping[str, str] | None = None
+) -> Iterator[ServiceProcess]:
+    """`service` on a private copy of the registry `source` (`workdir/registry`), its log in
+    `workdir`: what the service writes or a test breaks stays out of the shared registry."""
+    with service(registry_copy(source, workdir / "registry"), workdir, env) as running:
+        yield running
+
+
 @dataclass
 class WorkerProcess:
     """A running `python -m worker` in its own session, so a test can kill all of it."""
