@@ -20,7 +20,7 @@ from typing import Any
 
 import studies
 from matplotlib.figure import Figure
-from studies import Mode, NamedSweep, Study
+from studies import Mode, Study
 
 PAPER_21_DOF = {"deepcollide": 87.61, "fastron": 80.45}
 """The only per-DoF accuracies the authors released: their 21-DoF Pareto results (%)."""
@@ -48,24 +48,9 @@ def build(mode: Mode) -> Study:
     sweeps = []
     for seeds in seed_sets:
         cell = {**data, "seeds": seeds}
-        sweeps += [
-            NamedSweep(
-                "deepcollide",
-                studies.sweep_of(
-                    "deepcollide", studies.deepcollide_params(mode, deepcollide), **cell
-                ),
-            ),
-            NamedSweep("fastron", studies.sweep_of("fastron", fastron, **cell)),
-        ]
+        sweeps += studies.paper_models(mode, deepcollide, fastron, default=mode == "paper", **cell)
         if mode == "quick":
-            composite = {"epochs": [studies.QUICK_EPOCHS]}
-            sweeps.append(
-                NamedSweep(
-                    "composite", studies.sweep_of("deepcollide-composite", composite, **cell)
-                )
-            )
-        elif mode == "paper":
-            sweeps.append(studies.default_model(**cell))
+            sweeps.append(studies.quick_composite(**cell))
     return Study(
         name="dof",
         title="DoF scaling: 1-6 arms, 25 obstacles",

@@ -20,7 +20,7 @@ from typing import Any
 
 import studies
 from matplotlib.figure import Figure
-from studies import Mode, NamedSweep, Study
+from studies import Mode, Study
 
 PAPER_POINTS: dict[str, list[tuple[str, float, float, float]]] = {
     "us_per_config": [
@@ -55,20 +55,10 @@ def build(mode: Mode) -> Study:
     else:
         data = {"seeds": studies.PAPER_SEEDS, "train": [30_000], "test": 5_000}
         deepcollide, fastron = studies.DEEPCOLLIDE_GRID, studies.FASTRON_GRID
-    sweeps = [
-        NamedSweep(
-            "deepcollide",
-            studies.sweep_of("deepcollide", studies.deepcollide_params(mode, deepcollide), **data),
-        ),
-        NamedSweep("fastron", studies.sweep_of("fastron", fastron, **data)),
-    ]
+    # Quick runs put the compositional model where the others have our default one.
+    sweeps = studies.paper_models(mode, deepcollide, fastron, default=mode != "quick", **data)
     if mode == "quick":
-        composite = {"epochs": [studies.QUICK_EPOCHS]}
-        sweeps.append(
-            NamedSweep("composite", studies.sweep_of("deepcollide-composite", composite, **data))
-        )
-    else:
-        sweeps.append(studies.default_model(**data))
+        sweeps.append(studies.quick_composite(**data))
     return Study(
         name="pareto",
         title="Pareto fronts, 21 DoF (3 arms, 25 obstacles)",

@@ -19,7 +19,7 @@ from typing import Any
 
 import studies
 from matplotlib.figure import Figure
-from studies import Mode, NamedSweep, Study
+from studies import Mode, Study
 
 FULL_SIZES = [100, 1_000, 5_000, 10_000, 20_000, 40_000, 60_000, 80_000, 100_000]
 PAPER_SIZES = [100, 1_000, 10_000, 30_000, 100_000]
@@ -45,13 +45,9 @@ def build(mode: Mode) -> Study:
         seed_sets = [[seed] for seed in studies.PAPER_SEEDS]
     sweeps = []
     for seeds in seed_sets:
-        params = studies.deepcollide_params(mode, deepcollide)
-        sweeps += [
-            NamedSweep("deepcollide", studies.sweep_of("deepcollide", params, seeds=seeds, **data)),
-            NamedSweep("fastron", studies.sweep_of("fastron", fastron, seeds=seeds, **data)),
-        ]
-        if mode == "paper":
-            sweeps.append(studies.default_model(seeds=seeds, **data))
+        sweeps += studies.paper_models(
+            mode, deepcollide, fastron, default=mode == "paper", seeds=seeds, **data
+        )
     return Study(
         name="sample_size",
         title="Sample size, 21 DoF (3 arms, 25 obstacles)",

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 import studies
 from matplotlib.figure import Figure
-from studies import Mode, NamedSweep, Study
+from studies import Mode, Study
 
 SAMPLINGS = ["uniform", "rejection", "combo"]
 
@@ -43,15 +43,7 @@ def build(mode: Mode) -> Study:
         data |= {"seeds": studies.PAPER_SEEDS, "train": [25_000], "test": 5_000}
         deepcollide = studies.DEEPCOLLIDE_GRID
         fastron = {"gamma": [1.0, 5.0, 10.0], "beta": [1.0, 500.0, 1000.0], **caps}
-    sweeps = [
-        NamedSweep(
-            "deepcollide",
-            studies.sweep_of("deepcollide", studies.deepcollide_params(mode, deepcollide), **data),
-        ),
-        NamedSweep("fastron", studies.sweep_of("fastron", fastron, **data)),
-    ]
-    if mode == "paper":
-        sweeps.append(studies.default_model(**data))
+    sweeps = studies.paper_models(mode, deepcollide, fastron, default=mode == "paper", **data)
     return Study(
         name="sampling_strategy",
         title="Training-set sampling, 3 far arms, 25 obstacles, uniform test set",

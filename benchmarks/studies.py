@@ -176,6 +176,35 @@ def default_model(**data: Any) -> NamedSweep:
     return NamedSweep(DEFAULT_SERIES, sweep_of(DEFAULT_MODEL_KIND, {}, **data))
 
 
+def paper_models(
+    mode: Mode,
+    deepcollide: dict[str, list[Any]],
+    fastron: dict[str, list[Any]],
+    *,
+    default: bool,
+    **data: Any,
+) -> list[NamedSweep]:
+    """The paper's two models on one cell of `data`: DeepCollide on the paper's recipe
+    (`deepcollide_params`) and Fastron FK, then, with `default`, our default model on the
+    same rows (what the claims compare them with)."""
+    sweeps = [
+        NamedSweep(
+            "deepcollide", sweep_of("deepcollide", deepcollide_params(mode, deepcollide), **data)
+        ),
+        NamedSweep("fastron", sweep_of("fastron", fastron, **data)),
+    ]
+    if default:
+        sweeps.append(default_model(**data))
+    return sweeps
+
+
+def quick_composite(**data: Any) -> NamedSweep:
+    """The compositional model at `QUICK_EPOCHS` on `data`: the extra series of quick runs."""
+    return NamedSweep(
+        "composite", sweep_of("deepcollide-composite", {"epochs": [QUICK_EPOCHS]}, **data)
+    )
+
+
 # Running -------------------------------------------------------------------------------------
 
 
