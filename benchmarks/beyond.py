@@ -23,17 +23,11 @@ from __future__ import annotations
 import sys
 from typing import Any
 
-from paper_setting import evaluate_models, mean_std, parse_args, report
+from paper_setting import deepcollide_model, evaluate_models, mean_std, parse_args, report
 
 MODELS: dict[str, dict[str, Any]] = {
-    "monolithic, paper recipe": {
-        "kind": "deepcollide",
-        "params": {"frequencies": 12, "sigma": 1.0, "beta": 1.0, "recipe": "paper"},
-    },
-    "monolithic, default recipe": {
-        "kind": "deepcollide",
-        "params": {"frequencies": 12, "sigma": 1.0, "beta": 1.0, "recipe": "default"},
-    },
+    "monolithic, paper recipe": deepcollide_model("paper"),
+    "monolithic, default recipe": deepcollide_model("default"),
     "compositional": {"kind": "deepcollide-composite", "params": {}},
 }
 

@@ -15,17 +15,11 @@ from __future__ import annotations
 import sys
 from typing import Any
 
-from paper_setting import evaluate_models, mean_std, parse_args, report
+from paper_setting import deepcollide_model, evaluate_models, mean_std, parse_args, report
 
 MODELS: dict[str, dict[str, Any]] = {
-    "deepcollide-paper": {
-        "kind": "deepcollide",
-        "params": {"frequencies": 12, "sigma": 1.0, "beta": 1.0, "recipe": "paper"},
-    },
-    "deepcollide-default": {
-        "kind": "deepcollide",
-        "params": {"frequencies": 12, "sigma": 1.0, "beta": 1.0, "recipe": "default"},
-    },
+    "deepcollide-paper": deepcollide_model("paper"),
+    "deepcollide-default": deepcollide_model("default"),
     "fastron-30k": {
         "kind": "fastron",
         "params": {"gamma": 1.0, "beta": 1.0, "max_updates": 30000, "max_support": 30000},

@@ -31,6 +31,14 @@ from deepcollide_core.simulation import CollisionWorld
 from deepcollide_core.spec import TrainingRequest, resolve_scene
 
 OUT = Path(__file__).parent / "out"
+PAPER_DEEPCOLLIDE = {"frequencies": 12, "sigma": 1.0, "beta": 1.0}
+"""The paper's fixed DeepCollide configuration (|L| = 12, σ = 1, β = 1)."""
+
+
+def deepcollide_model(recipe: str) -> dict[str, Any]:
+    """The paper's DeepCollide configuration trained on `recipe` ("paper": the authors' L1
+    and SGD; "default": ours): one spec, so headline.py and beyond.py train the same model."""
+    return {"kind": "deepcollide", "params": {**PAPER_DEEPCOLLIDE, "recipe": recipe}}
 
 
 def request_for(seed: int, model: dict[str, Any], train: int, test: int) -> TrainingRequest:
