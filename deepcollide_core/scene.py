@@ -83,6 +83,21 @@ def _check_quaternion(q: Quaternion) -> Quaternion:
     return q
 
 
+def _check_urdf(urdf: str | None) -> str | None:
+    """Accept a URDF name that `resolve_urdf` finds (it raises otherwise), unchanged; an unset
+    optional field (None) passes."""
+    if urdf is not None:
+        resolve_urdf(urdf)
+    return urdf
+
+
+def _check_mesh(mesh: str | None) -> str | None:
+    """Accept a mesh name or upload id that `resolve_mesh` finds, unchanged; None passes."""
+    if mesh is not None:
+        resolve_mesh(mesh)
+    return mesh
+
+
 class Robot(StrictModel):
     """A fixed-base arm loaded from a URDF relative to `pybullet_data`."""
 
@@ -92,11 +107,7 @@ class Robot(StrictModel):
 
     _unit = field_validator("base_orientation")(_check_quaternion)
 
-    @field_validator("urdf")
-    @classmethod
-    def _safe_urdf(cls, value: str) -> str:
-        resolve_urdf(value)
-        return value
+    _urdf_found = field_validator("urdf")(_check_urdf)
 
 
 class BoxObstacle(StrictModel):
@@ -148,19 +159,8 @@ class MeshObstacle(StrictModel):
 
     _unit = field_validator("orientation")(_check_quaternion)
 
-    @field_validator("urdf")
-    @classmethod
-    def _safe_urdf(cls, value: str | None) -> str | None:
-        if value is not None:
-            resolve_urdf(value)
-        return value
-
-    @field_validator("mesh")
-    @classmethod
-    def _safe_mesh(cls, value: str | None) -> str | None:
-        if value is not None:
-            resolve_mesh(value)
-        return value
+    _urdf_found = field_validator("urdf")(_check_urdf)
+    _mesh_found = field_validator("mesh")(_check_mesh)
 
     @model_validator(mode="after")
     def _one_source(self) -> MeshObstacle:
@@ -257,11 +257,7 @@ class GenerateSpec(StrictModel):
     points: Annotated[int, Strict(), Field(ge=1, le=MAX_POINTS)] = 4096
     """The camera's points in a `cell-points` arrangement."""
 
-    @field_validator("urdf")
-    @classmethod
-    def _safe_urdf(cls, value: str) -> str:
-        resolve_urdf(value)
-        return value
+    _urdf_found = field_validator("urdf")(_check_urdf)
 
     @model_validator(mode="after")
     def _cells_fit(self) -> GenerateSpec:
