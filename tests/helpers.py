@@ -102,6 +102,17 @@ def two_arm_scene() -> Scene:
     )
 
 
+def two_arm_request(
+    dataset: dict[str, Any], model: dict[str, Any] | None = None
+) -> TrainingRequest:
+    """A request on `two_arm_scene`, whose arm-arm and arm-environment terms give the
+    certification and top-up tests more than one OR-term; `model` None is the default kind."""
+    body: dict[str, Any] = {"scene": two_arm_scene().model_dump(), "dataset": dataset}
+    if model is not None:
+        body["model"] = model
+    return TrainingRequest.model_validate(body)
+
+
 def tiny_request(
     train: int = 200,
     test: int = 100,

@@ -27,9 +27,8 @@ from deepcollide_core.pipeline import planner_points, run_training
 from deepcollide_core.predictor import Predictor
 from deepcollide_core.registry import MANIFEST_FILE, Registry
 from deepcollide_core.sampling import uniform
-from deepcollide_core.spec import TrainingRequest
 from deepcollide_core.termmargins import calibration_parts
-from tests.helpers import clone_model, two_arm_scene
+from tests.helpers import clone_model, two_arm_request
 
 pytestmark = pytest.mark.slow
 
@@ -39,21 +38,15 @@ TARGETS = (0.99, 0.995)
 
 @pytest.fixture(scope="module")
 def certified(tmp_path_factory: pytest.TempPathFactory) -> tuple[Registry, str]:
-    request = TrainingRequest.model_validate(
+    request = two_arm_request(
         {
-            "scene": two_arm_scene().model_dump(),
-            "dataset": {
-                "train": 2000,
-                "test": 500,
-                "calibration": 16_000,
-                "term_positives": 0,  # no top-up: the halves alone certify 0.99 and 0.995
-                "seed": 7,
-            },
-            "model": {
-                "kind": "deepcollide-links",
-                "params": {"epochs": 3, "hidden": 32, "spheres": "none"},
-            },
-        }
+            "train": 2000,
+            "test": 500,
+            "calibration": 16_000,
+            "term_positives": 0,  # no top-up: the halves alone certify 0.99 and 0.995
+            "seed": 7,
+        },
+        {"kind": "deepcollide-links", "params": {"epochs": 3, "hidden": 32, "spheres": "none"}},
     )
     registry = Registry(tmp_path_factory.mktemp("certificate"))
     return registry, run_training(request, registry)

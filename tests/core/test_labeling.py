@@ -17,15 +17,14 @@ from deepcollide_core.labeling import (
 )
 from deepcollide_core.sampling import uniform
 from deepcollide_core.spec import TrainingRequest, resolve_scene
-from tests.helpers import tiny_request, two_arm_scene
+from tests.helpers import tiny_request, two_arm_request
 
 
 def top_up_request(term_positives: int) -> TrainingRequest:
     """The two-arm scene (several OR-terms) with a 1,000-row calibration split and no test
     split, wanting `term_positives` positives per term: the request the top-up tests label."""
-    dataset = {"train": 10, "test": 0, "calibration": 1000, "term_positives": term_positives}
-    return TrainingRequest.model_validate(
-        {"scene": two_arm_scene().model_dump(), "dataset": dataset}
+    return two_arm_request(
+        {"train": 10, "test": 0, "calibration": 1000, "term_positives": term_positives}
     )
 
 

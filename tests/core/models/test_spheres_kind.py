@@ -9,16 +9,13 @@ import pytest
 from deepcollide_core.pipeline import run_training
 from deepcollide_core.registry import Registry
 from deepcollide_core.spec import TrainingRequest
-from tests.helpers import two_arm_scene
+from tests.helpers import two_arm_request
 
 
 def request(margin: float) -> TrainingRequest:
-    return TrainingRequest.model_validate(
-        {
-            "scene": two_arm_scene().model_dump(),
-            "dataset": {"train": 200, "test": 1500, "calibration": 1000, "seed": 2},
-            "model": {"kind": "spheres", "params": {"fit": "quick", "margin": margin}},
-        }
+    return two_arm_request(
+        {"train": 200, "test": 1500, "calibration": 1000, "seed": 2},
+        {"kind": "spheres", "params": {"fit": "quick", "margin": margin}},
     )
 
 

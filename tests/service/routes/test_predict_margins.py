@@ -15,8 +15,7 @@ from fastapi.testclient import TestClient
 from deepcollide_core.pipeline import run_training
 from deepcollide_core.predictor import Predictor
 from deepcollide_core.registry import MANIFEST_FILE, Registry
-from deepcollide_core.spec import TrainingRequest
-from tests.helpers import clone_model, serve, settings_for, two_arm_scene
+from tests.helpers import clone_model, serve, settings_for, two_arm_request
 
 pytestmark = pytest.mark.slow
 
@@ -30,17 +29,9 @@ MARGINS = {"arm0-arm1": 0.03, "arm0-env": 0.01}
 def root(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A small links model, cloned as `MARGINED` with `MARGINS` in its stored config."""
     root = tmp_path_factory.mktemp("margins") / "registry"
-    request = TrainingRequest.model_validate(
-        {
-            "scene": two_arm_scene().model_dump(),
-            "dataset": {
-                "train": 800,
-                "test": 200,
-                "calibration": 2000,
-                "seed": 5,
-            },
-            "model": {"kind": "deepcollide-links", "params": {"epochs": 2, "hidden": 32}},
-        }
+    request = two_arm_request(
+        {"train": 800, "test": 200, "calibration": 2000, "seed": 5},
+        {"kind": "deepcollide-links", "params": {"epochs": 2, "hidden": 32}},
     )
     source = run_training(request, Registry(root))
     target = clone_model(root, source, MARGINED)
