@@ -26,9 +26,9 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from deepcollide_core.linkskernel import KernelNets, KernelTables, _chunk, _jit, _workspace
+from deepcollide_core.linkskernel import CompiledModel, KernelNets, KernelTables, _chunk, _jit
 
-__all__ = ["REFINE_ROWS", "EdgeWalk", "walk_edges"]
+__all__ = ["REFINE_ROWS", "EdgeWalk", "edge_intervals", "walk_edges"]
 
 REFINE_ROWS = 8
 """Points per chunk when the points before a collision are checked in order (`earliest`)."""
@@ -42,6 +42,35 @@ class EdgeWalk:
     # outside the uncertain band, −1 if none
     checked: int  # points the model answered
     uncertain: np.ndarray  # (U, 2) int64: (edge, point index) in the band, in visiting order
+
+
+@_jit
+def _intervals(segments: np.ndarray, resolution: float, max_points: int) -> np.ndarray:
+    """`segments.intervals` of edges (m, 2, dof), compiled: per edge the largest joint step
+    over `resolution`, rounded up, at least 1; empty where the edges would need more than
+    `max_points` points or `resolution` is not a positive number."""
+    steps = np.empty(segments.shape[0], dtype=np.int64)
+    if not 0.0 < resolution < np.inf:
+        return steps[:0]
+    needed = 0.0
+    for e in range(segments.shape[0]):
+        span = 0.0
+        for j in range(segments.shape[2]):
+            span = max(span, abs(segments[e, 1, j] - segments[e, 0, j]))
+        count = max(1.0, np.ceil(span / resolution - 1e-9))  # (math.ceil: an int64 in numba)
+        needed += count + 1.0
+        if not needed <= max_points:  # (NaN and inf fail too)
+            return steps[:0]
+        steps[e] = int(count)
+    return steps
+
+
+def edge_intervals(segments: np.ndarray, resolution: float, max_points: int) -> np.ndarray | None:
+    """Intervals per edge (m,) int64 of finite edges (m, 2, dof), as `segments.intervals`
+    counts them, in one compiled call (numpy's ten small-array operations cost a one-edge
+    check a sixth of its time); None where `segments.intervals_within` would refuse them."""
+    steps = _intervals(segments, float(resolution), int(max_points))
+    return steps if len(steps) == len(segments) else None
 
 
 @_jit
@@ -150,12 +179,18 @@ def _walk(
     model: Any,
     segments: np.ndarray,
     steps: np.ndarray,
-    cuts: _Cuts,
+    cut: float,
+    band_low: float,
+    band_high: float,
+    max_distance: float,
+    proven_offset: float,
     earliest: bool,
 ) -> tuple[np.ndarray, int, np.ndarray]:
     """Every edge of a call: (hit per edge, points checked, uncertain (edge, index) pairs)."""
-    t, nets = model[0]
-    w = _workspace(t, nets)
+    t, nets, w = model[0]
+    # The cuts arrive as floats: a tuple argument is typed field by field on every call.
+    stop = min(cut, np.nextafter(band_low, -np.inf))
+    cuts = _Cuts(cut, band_low, band_high, stop, max(cut, band_high), max_distance, proven_offset)
     longest = int(steps.max()) + 1
     walk = _Walk(
         np.empty(longest, dtype=np.int64),
@@ -195,7 +230,7 @@ def _walk(
 
 
 def walk_edges(
-    model: Any,
+    model: CompiledModel,
     segments: np.ndarray,
     steps: np.ndarray,
     cut: float,
@@ -204,25 +239,19 @@ def walk_edges(
     max_distance: float,
     proven_offset: float,
 ) -> EdgeWalk:
-    """Walk edges (m, 2, dof) of `steps` (m,) intervals each under `model`
-    (`linkskernel.compiled`): a point collides when its
-    clearance is ≤ `cut` metres, except inside `band` (clearances, verified mode), whose points
-    are returned for an exact check instead."""
+    """Walk edges (m, 2, dof) of `steps` (m,) intervals each under `model`: a point collides
+    when its clearance is ≤ `cut` metres, except inside `band` (clearances, verified mode),
+    whose points are returned for an exact check instead."""
     low, high = band if band is not None else (math.inf, -math.inf)
-    cuts = _Cuts(
-        cut=float(cut),
-        band_low=float(low),
-        band_high=float(high),
-        stop=min(float(cut), math.nextafter(float(low), -math.inf)),
-        relevant=max(float(cut), float(high)),
-        max_distance=float(max_distance),
-        proven_offset=float(proven_offset),
-    )
     hits, checked, uncertain = _walk(
-        model,
+        model.holder(),
         np.ascontiguousarray(segments, dtype=np.float64),
         np.ascontiguousarray(steps, dtype=np.int64),
-        cuts,
+        float(cut),
+        float(low),
+        float(high),
+        float(max_distance),
+        float(proven_offset),
         bool(earliest),
     )
     return EdgeWalk(hits, int(checked), uncertain)

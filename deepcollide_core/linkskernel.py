@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 import os
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any, NamedTuple
 
@@ -36,6 +37,7 @@ except ImportError:  # pragma: no cover - numba is a declared dependency
 __all__ = [
     "CHUNK_ROWS",
     "KINDS",
+    "CompiledModel",
     "NET_ROWS",
     "PARALLEL_MIN_ROWS",
     "KernelNet",
@@ -47,6 +49,7 @@ __all__ = [
     "input_width",
     "probabilities",
     "unused_net",
+    "within",
 ]
 
 
@@ -796,18 +799,54 @@ def _chunk(
     return -1
 
 
-def compiled(tables: KernelTables, nets: KernelNets) -> Any:
-    """A model's tables and networks in one numba container: a compiled call then unboxes one
-    object instead of ~60 arrays, which cost ~20 µs a call (a batch-1 call's whole budget)."""
+class CompiledModel:
+    """A model's tables and networks as compiled calls take them: one numba container per
+    calling thread holding (tables, networks, scratch workspace). A call then unboxes one
+    object instead of ~60 arrays (~20 µs a call, a batch-1 call's whole budget) and allocates
+    no scratch (~2.5 µs); threads never share a workspace, so the split batches and the
+    service's threads may call one model at once."""
+
+    def __init__(self, tables: KernelTables, nets: KernelNets) -> None:
+        self.tables = tables
+        self.nets = nets
+        self._local = threading.local()
+
+    def holder(self) -> Any:
+        """The calling thread's container (built on its first call)."""
+        holder = getattr(self._local, "holder", None)
+        if holder is None:
+            holder = self._local.holder = _holder(self.tables, self.nets)
+        return holder
+
+
+def compiled(tables: KernelTables, nets: KernelNets) -> CompiledModel:
+    """A model's tables and networks, ready for `clearances`, `probabilities` and the edge
+    walk (linkedges.py)."""
+    return CompiledModel(tables, nets)
+
+
+@_jit
+def _holder(t: KernelTables, nets: KernelNets) -> Any:
     holder = typed.List()
-    holder.append((tables, nets))
+    holder.append((t, nets, _workspace(t, nets)))
     return holder
 
 
 @_jit
+def within(q: np.ndarray, low: np.ndarray, high: np.ndarray) -> bool:
+    """Every entry of q (n, dof) a number in [low[j], high[j]] (NaN fails): a request's
+    limits check in one compiled call, where numpy's four small-array operations cost a
+    batch-1 call a quarter of its time."""
+    for i in range(q.shape[0]):
+        for j in range(q.shape[1]):
+            if not low[j] <= q[i, j] <= high[j]:
+                return False
+    return True
+
+
+@_jit
 def _clearances(model: Any, q: np.ndarray, max_distance: float, proven_offset: float) -> np.ndarray:
-    t, nets = model[0]
-    w = _workspace(t, nets)
+    t, nets, w = model[0]
     out = np.empty(q.shape[0])
     rows = np.empty((min(CHUNK_ROWS, q.shape[0]), q.shape[1]))
     for start in range(0, q.shape[0], CHUNK_ROWS):
@@ -858,35 +897,35 @@ def _pool() -> ThreadPoolExecutor:
     return _POOL[0]
 
 
-def _split(compute: Any, q: np.ndarray, threads: int, *args: float) -> np.ndarray:
-    """`compute(part, *args)` over q, split across up to `threads` threads for a large batch
-    (the compiled code releases the GIL)."""
-    parts = max(1, min(threads, len(q) // PARALLEL_MIN_ROWS))
+def _split(kernel: Any, model: CompiledModel, q: np.ndarray, threads: int, *args: float) -> Any:
+    """`kernel(holder, part, *args)` over q (each thread its own holder), split across up to
+    `threads` threads for a large batch (the compiled code releases the GIL)."""
+    rows = np.ascontiguousarray(q)
+    parts = max(1, min(threads, len(rows) // PARALLEL_MIN_ROWS))
     if parts == 1:
-        return compute(q, *args)
-    done = _pool().map(lambda part: compute(part, *args), np.array_split(q, parts))
+        return kernel(model.holder(), rows, *args)
+    done = _pool().map(
+        lambda part: kernel(model.holder(), part, *args), np.array_split(rows, parts)
+    )
     return np.concatenate(list(done))
 
 
 def clearances(
-    model: Any,
+    model: CompiledModel,
     q: np.ndarray,
     max_distance: float,
     proven_offset: float,
     threads: int = 1,
 ) -> np.ndarray:
-    """Each configuration's clearance (n,) float64 under `model` (`compiled`), in metres, at
-    most `max_distance` (a pair proved penetrating answers its ub less `proven_offset`, one
-    proved free nothing: models.links.settled_values), from rows q (n, dof) read as float32,
-    as the model does."""
-    rows = np.ascontiguousarray(q)
-    return _split(
-        lambda part, *a: _clearances(model, part, *a), rows, threads, max_distance, proven_offset
-    )
+    """Each configuration's clearance (n,) float64 under `model`, in metres, at most
+    `max_distance` (a pair proved penetrating answers its ub less `proven_offset`, one proved
+    free nothing: models.links.settled_values), from rows q (n, dof) read as float32, as the
+    model does."""
+    return _split(_clearances, model, q, threads, max_distance, proven_offset)
 
 
 def probabilities(
-    model: Any,
+    model: CompiledModel,
     q: np.ndarray,
     logit_metres: float,
     max_distance: float,
@@ -895,12 +934,4 @@ def probabilities(
 ) -> np.ndarray:
     """P(collision) (n,) float32 of rows q (n, dof) under `model`: `clearances` through the
     model's logit, −clearance / `logit_metres`, and a sigmoid — numpy in and out."""
-    rows = np.ascontiguousarray(q)
-    return _split(
-        lambda part, *a: _probabilities(model, part, *a),
-        rows,
-        threads,
-        logit_metres,
-        max_distance,
-        proven_offset,
-    )
+    return _split(_probabilities, model, q, threads, logit_metres, max_distance, proven_offset)

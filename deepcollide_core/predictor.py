@@ -18,6 +18,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from deepcollide_core import linkskernel
 from deepcollide_core.calibration import CERTIFIED_DTYPE
 from deepcollide_core.decision import (
     DEFAULT_THRESHOLD,
@@ -31,7 +32,7 @@ from deepcollide_core.evaluation import model_probabilities
 from deepcollide_core.fastlinks import FastLinks
 from deepcollide_core.fastpath import BF16_ACCURACY_TOLERANCE, serving_module, warm_up
 from deepcollide_core.labeling import label_options
-from deepcollide_core.linkedges import EdgeWalk
+from deepcollide_core.linkedges import EdgeWalk, edge_intervals
 from deepcollide_core.manifest import Manifest, OperatingPoint, VerificationBand
 from deepcollide_core.models import CollisionModel, import_model
 from deepcollide_core.models.links import (
@@ -70,6 +71,14 @@ def resolve_device(requested: str) -> str:
     if requested == "cpu":
         return "cpu"
     raise InvalidInput(f"device must be one of cpu, cuda, auto; got {requested!r}")
+
+
+def _within(rows: np.ndarray, low: np.ndarray, high: np.ndarray) -> bool:
+    """Every entry of rows (n, dof) in [low[j], high[j]] (NaN fails): compiled where numba is
+    (one call, a fifth of numpy's four small-array operations at batch 1), numpy otherwise."""
+    if linkskernel.available():
+        return bool(linkskernel.within(rows, low, high))
+    return bool(((rows >= low) & (rows <= high)).all())
 
 
 class Predictor:
@@ -182,6 +191,11 @@ class Predictor:
 
     def validate(self, q: Any) -> np.ndarray:
         """`q` as a float32 (n, dof) array, or `InvalidInput` saying what is wrong and where."""
+        return self._checked_rows(q).astype(np.float32)
+
+    def _checked_rows(self, q: Any) -> np.ndarray:
+        """`q` as a float64 (n, dof) array that `validate` accepts (the compiled pass reads it
+        as float32 itself), or `InvalidInput`."""
         try:
             array = np.asarray(q, dtype=np.float64)
         except (TypeError, ValueError) as error:
@@ -191,17 +205,17 @@ class Predictor:
                 f"configurations must have shape (n, {self.dof}) with n >= 1, got {array.shape}"
             )
         self._check_limits(array)
-        return array.astype(np.float32)
+        return array
 
     def _check_limits(self, array: np.ndarray) -> None:
         """`InvalidInput` naming the first entry of `array` (…, dof) that is not a finite
         number inside its joint's limits."""
         low, high = self._accepted
+        rows = array.reshape(-1, self.dof)
         # One pass for the usual case: NaN and ±inf fail a comparison too, so only a bad
         # request pays for telling them apart.
-        if ((array >= low) & (array <= high)).all():
+        if _within(rows, low, high):
             return
-        rows = array.reshape(-1, self.dof)
         bad = ~np.isfinite(rows)
         if bad.any():
             row, joint = np.argwhere(bad)[0]
@@ -221,10 +235,11 @@ class Predictor:
         `validated=True` skips `validate` for rows that went through it already (the
         service's micro-batches, stacked from requests validated one by one).
         """
-        rows = np.asarray(q, dtype=np.float32) if validated else self.validate(q)
         module = self.safety_module if margined else self.module
         if self.device == "cpu" and isinstance(module, FastLinks) and module.compiled is not None:
-            return module.probability(rows)  # the compiled pass, numpy in and out
+            # the compiled pass, numpy in and out, reading float64 rows as float32 itself
+            return module.probability(q if validated else self._checked_rows(q))
+        rows = np.asarray(q, dtype=np.float32) if validated else self.validate(q)
         return model_probabilities(module, rows, device=self.device, batch_size=None)
 
     def decide(
@@ -274,7 +289,9 @@ class Predictor:
         uncertified = None if safety is None else self.uncertified_terms(safety)
         module = self.safety_module if safety is not None else self.module
         if self.device == "cpu" and isinstance(module, FastLinks) and 0.0 < cut < 1.0:
-            steps = intervals_within(array, resolution, max_points)
+            steps = edge_intervals(array, resolution, max_points)
+            if steps is None:  # refused: `intervals_within` says why
+                steps = intervals_within(array, resolution, max_points)
             walk = module.walk_edges(
                 array,
                 steps,
@@ -313,7 +330,7 @@ class Predictor:
         """The answer of a compiled edge walk, PyBullet deciding its uncertain points (in the
         order walked, or by fraction with `earliest`), each edge stopping at its first exact
         collision."""
-        hit = walk.hit.copy()
+        hit = walk.hit.copy() if len(walk.uncertain) else walk.hit
         verified = 0
         for edge in np.unique(walk.uncertain[:, 0]) if len(walk.uncertain) else ():
             indices = walk.uncertain[walk.uncertain[:, 0] == edge, 1]
@@ -326,8 +343,9 @@ class Predictor:
                 if self.exact_labels(point[None].astype(np.float32))[0]:
                     hit[edge] = k
                     break
-        fraction = (hit / steps).tolist()
-        first = [None if h < 0 else f for h, f in zip(hit.tolist(), fraction, strict=True)]
+        first = [
+            None if h < 0 else h / n for h, n in zip(hit.tolist(), steps.tolist(), strict=True)
+        ]
         return SegmentAnswer(hit < 0, first, walk.checked, verified, cut, uncertified)
 
     def logit_gradient(self, q: Any) -> tuple[np.ndarray, np.ndarray]:

@@ -15,7 +15,7 @@ from deepcollide_core import linkedges, linkskernel
 from deepcollide_core.calibration import OVERALL_POSITIVES, TERM_TPR_TARGET
 from deepcollide_core.clearance import MAX_DISTANCE
 from deepcollide_core.dataset import Dataset
-from deepcollide_core.errors import IncompatibleModel
+from deepcollide_core.errors import IncompatibleModel, InvalidInput
 from deepcollide_core.fastlinks import FastLinks
 from deepcollide_core.geometry.distances import point_box_distance
 from deepcollide_core.geometry.links import link_geometries
@@ -39,7 +39,14 @@ from deepcollide_core.pipeline import run_training
 from deepcollide_core.predictor import Predictor
 from deepcollide_core.registry import Registry
 from deepcollide_core.scene import resolve_urdf
-from deepcollide_core.segments import SegmentAnswer, interpolate, summarise
+from deepcollide_core.segments import (
+    SegmentAnswer,
+    interpolate,
+    intervals,
+    intervals_within,
+    points_needed,
+    summarise,
+)
 from deepcollide_core.simulation import CollisionWorld
 from deepcollide_core.spec import DatasetSpec, TrainingRequest
 from deepcollide_core.spheres import SphereChecker
@@ -292,6 +299,29 @@ def test_rake_visits_every_point_once_spread_out_first() -> None:
             for k in (2, 3):
                 seen = np.sort(np.concatenate([[0], order[: 2**k]]))
                 assert np.diff(seen).max() <= math.ceil(steps / 2**k)
+
+
+def test_compiled_edge_intervals_count_as_the_interpolation_does() -> None:
+    """The walk's step counts are `segments.intervals` (else its fractions and point counts
+    would differ from answering every point), and it refuses what `intervals_within` refuses."""
+    rng = np.random.default_rng(4)
+    start = rng.uniform(-2, 2, (200, 7))
+    end = start + rng.normal(scale=0.4, size=start.shape) * (rng.random((200, 1)) < 0.9)
+    end[:4] = start[:4]  # zero-length edges count one interval
+    end[3, 0] += 0.3  # a step of six resolutions (within rounding)
+    segments = np.stack([start, end], axis=1)
+    for resolution in (0.05, 0.013, 0.3, 10.0):
+        steps = linkedges.edge_intervals(segments, resolution, 10**9)
+        assert steps is not None and steps.dtype == np.int64
+        np.testing.assert_array_equal(steps, intervals(segments, resolution).astype(np.int64))
+    assert linkedges.edge_intervals(segments[3:4], 0.05, 10**9).tolist() == [6]  # type: ignore[union-attr]
+    needed = points_needed(segments, 0.05)
+    assert linkedges.edge_intervals(segments, 0.05, needed) is not None
+    for resolution, cap in ((0.05, needed - 1), (0.0, 10**9), (-1.0, 10**9), (math.nan, 10**9)):
+        assert linkedges.edge_intervals(segments, resolution, cap) is None
+        with pytest.raises(InvalidInput):  # (TooManyPoints is an InvalidInput)
+            intervals_within(segments, resolution, cap)
+    assert linkedges.edge_intervals(segments, 1e-300, 10**9) is None  # more than any cap
 
 
 def _planner_edges(predictor: Predictor, count: int, seed: int) -> np.ndarray:
