@@ -17,6 +17,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -33,32 +34,46 @@ from tests.helpers import REPO_ROOT, TinyModel, Unpickled, clone_model, stub_man
 pytestmark = [pytest.mark.timeout(180), pytest.mark.slow]
 
 
+@dataclass(frozen=True)
+class Served:
+    """The running service, the registry it serves (which the tests damage and write to), an
+    HTTP client and a valid predict body for the tiny model (any clone of it takes the same)."""
+
+    api: ServiceProcess
+    root: Path
+    http: httpx.Client
+    body: dict[str, Any]
+
+    def get(self, path: str) -> httpx.Response:
+        return self.http.get(f"{self.api.url}{path}")
+
+    def predict(self, model_id: str) -> httpx.Response:
+        return self.http.post(f"{self.api.url}/predict", json=self.body | {"model_id": model_id})
+
+    def listed(self) -> list[str]:
+        return [m["model_id"] for m in self.get("/models").json()]
+
+
 @pytest.fixture(scope="module")
-def served(
+def running(
     tiny_model: TinyModel, tmp_path_factory: pytest.TempPathFactory
 ) -> Iterator[tuple[ServiceProcess, Path]]:
+    """One service for the module, on a private copy of the tiny model's registry."""
     workdir = tmp_path_factory.mktemp("fault-artifacts")
     root = registry_copy(tiny_model.root, workdir / "registry")
-    with service(root, workdir) as running:
-        yield running, root
+    with service(root, workdir) as api:
+        yield api, root
 
 
 @pytest.fixture
-def http() -> Iterator[httpx.Client]:
-    with httpx.Client(timeout=30.0) as client:
-        yield client
-
-
-@pytest.fixture(scope="module")
-def body(tiny_model: TinyModel) -> dict[str, Any]:
-    """A valid predict body for the tiny model (any clone of it takes the same)."""
+def served(running: tuple[ServiceProcess, Path], tiny_model: TinyModel) -> Iterator[Served]:
+    """What each test talks to: the module's service, with a fresh client."""
+    api, root = running
     limits = Registry(tiny_model.root).get_manifest(tiny_model.model_id).joint_limits
     q = np.random.default_rng(1).uniform(limits.lower, limits.upper, (4, 7))
-    return {"model_id": tiny_model.model_id, "configurations": q.tolist()}
-
-
-def predict(http: httpx.Client, url: str, body: dict[str, Any], model_id: str) -> httpx.Response:
-    return http.post(f"{url}/predict", json=body | {"model_id": model_id})
+    body = {"model_id": tiny_model.model_id, "configurations": q.tolist()}
+    with httpx.Client(timeout=30.0) as http:
+        yield Served(api, root, http, body)
 
 
 def reseal(directory: Path) -> None:
@@ -133,10 +148,8 @@ Damage = Callable[[Path, Path], None]
     ids=lambda value: getattr(value, "__name__", str(value)),
 )
 def test_a_damaged_model_is_refused_and_the_other_keeps_serving(
-    served: tuple[ServiceProcess, Path],
+    served: Served,
     tiny_model: TinyModel,
-    http: httpx.Client,
-    body: dict[str, Any],
     tmp_path: Path,
     index: int,
     damage: Damage,
@@ -144,21 +157,19 @@ def test_a_damaged_model_is_refused_and_the_other_keeps_serving(
     intact: bool,
 ) -> None:
     """`intact`: the bytes verify (checksum, safetensors) but the model cannot be built."""
-    api, root = served
     damaged = f"m-00000000000000c{index}"
     marker = tmp_path / "payload-ran"
-    damage(clone_model(root, tiny_model.model_id, damaged), marker)
+    damage(clone_model(served.root, tiny_model.model_id, damaged), marker)
 
-    refused = predict(http, api.url, body, damaged)
+    refused = served.predict(damaged)
     assert refused.status_code == 409, refused.text
     assert says in refused.json()["detail"]
     assert not marker.exists()  # a pickle in the registry is never unpickled
-    assert http.get(f"{api.url}/models/{damaged}").status_code in (200, 409)
-    listed = [m["model_id"] for m in http.get(f"{api.url}/models").json()]
-    assert tiny_model.model_id in listed
-    assert predict(http, api.url, body, tiny_model.model_id).status_code == 200
-    assert http.get(f"{api.url}/readyz").status_code == 200
-    assert (Registry(root).verify()[damaged] == "ok") is intact
+    assert served.get(f"/models/{damaged}").status_code in (200, 409)
+    assert tiny_model.model_id in served.listed()
+    assert served.predict(tiny_model.model_id).status_code == 200
+    assert served.get("/readyz").status_code == 200
+    assert (Registry(served.root).verify()[damaged] == "ok") is intact
 
 
 PUBLISH = """
@@ -208,14 +219,9 @@ def leftovers(root: Path, model_id: str) -> list[Path]:
 
 @pytest.mark.parametrize("mode", ["mid-write", "disk-full", "before-rename"])
 def test_a_publish_killed_midway_is_never_listed_or_served(
-    served: tuple[ServiceProcess, Path],
-    tiny_model: TinyModel,
-    http: httpx.Client,
-    body: dict[str, Any],
-    tmp_path: Path,
-    mode: str,
+    served: Served, tiny_model: TinyModel, tmp_path: Path, mode: str
 ) -> None:
-    api, root = served
+    root = served.root
     model_id = {"mid-write": "m-00000000000000b1", "disk-full": "m-00000000000000b2",
                 "before-rename": "m-00000000000000b3"}[mode]  # fmt: skip
     marker = tmp_path / "held"
@@ -232,10 +238,10 @@ def test_a_publish_killed_midway_is_never_listed_or_served(
     names = sorted(path.name for path in leftovers(root, model_id))
     print(f"publish died {mode}: {written / 1e6:.1f} MB left in tmp/ as {names}")
 
-    assert http.get(f"{api.url}/models/{model_id}").status_code == 404
-    assert model_id not in [m["model_id"] for m in http.get(f"{api.url}/models").json()]
-    assert predict(http, api.url, body, model_id).status_code == 404
-    assert predict(http, api.url, body, tiny_model.model_id).status_code == 200
+    assert served.get(f"/models/{model_id}").status_code == 404
+    assert model_id not in served.listed()
+    assert served.predict(model_id).status_code == 404
+    assert served.predict(tiny_model.model_id).status_code == 200
     assert model_id not in Registry(root).verify()
     assert bool(leftovers(root, model_id)) is (mode != "disk-full")  # invisible leftover ...
     Registry(root, clean_tmp=True)  # ... until the next start-up of a sole writer
@@ -243,5 +249,5 @@ def test_a_publish_killed_midway_is_never_listed_or_served(
 
     # The retry (here in this process) publishes it whole.
     Registry(root).publish_model(model_id, {"w": torch.ones(1000)}, stub_manifest(model_id))
-    assert http.get(f"{api.url}/models/{model_id}").status_code == 200
+    assert served.get(f"/models/{model_id}").status_code == 200
     assert Registry(root).verify()[model_id] == "ok"
