@@ -30,7 +30,7 @@ import tempfile
 import time
 import uuid
 import zipfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
@@ -108,6 +108,19 @@ def _remove(path: Path) -> None:
         shutil.rmtree(path, ignore_errors=True)
     else:
         path.unlink(missing_ok=True)
+
+
+def _read_info(locate: Callable[[], Path], what: str) -> dict[str, Any]:
+    """The JSON info file of an upload (`what`: "dataset <id>", "mesh <id>"): missing is
+    `NotFound`, unreadable or not JSON `ArtifactCorrupt`. `locate` runs inside that guard, so
+    whatever it raises as a ValueError (`mesh_info`'s id check) reads as unreadable too."""
+    try:
+        info: dict[str, Any] = json.loads(locate().read_bytes())
+    except FileNotFoundError:
+        raise NotFound(f"{what} not found") from None
+    except (OSError, ValueError) as exc:
+        raise ArtifactCorrupt(f"{what}: info unreadable: {exc}") from exc
+    return info
 
 
 class Registry:
@@ -400,14 +413,8 @@ class Registry:
 
     def dataset_info(self, dataset_id: str) -> dict[str, Any]:
         """The stored info of an upload (no rows read)."""
-        path = self._dataset_dir(dataset_id) / DATASET_INFO
-        try:
-            info: dict[str, Any] = json.loads(path.read_bytes())
-        except FileNotFoundError:
-            raise NotFound(f"dataset {dataset_id} not found") from None
-        except (OSError, ValueError) as exc:
-            raise ArtifactCorrupt(f"dataset {dataset_id}: info unreadable: {exc}") from exc
-        return info
+        path = self._dataset_dir(dataset_id) / DATASET_INFO  # a malformed id: InvalidInput
+        return _read_info(lambda: path, f"dataset {dataset_id}")
 
     def get_dataset(self, dataset_id: str) -> Upload:
         """The stored upload, checked against its id (a changed byte is `ArtifactCorrupt`)."""
@@ -442,13 +449,7 @@ class Registry:
 
     def mesh_info(self, mesh_id: str) -> dict[str, Any]:
         """The stored info of an uploaded mesh."""
-        try:
-            info: dict[str, Any] = json.loads(self._mesh_info_path(mesh_id).read_bytes())
-        except FileNotFoundError:
-            raise NotFound(f"mesh {mesh_id} not found") from None
-        except (OSError, ValueError) as exc:
-            raise ArtifactCorrupt(f"mesh {mesh_id}: info unreadable: {exc}") from exc
-        return info
+        return _read_info(lambda: self._mesh_info_path(mesh_id), f"mesh {mesh_id}")
 
     # Sweeps --------------------------------------------------------------------------------
 
