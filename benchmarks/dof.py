@@ -48,9 +48,9 @@ def build(mode: Mode) -> Study:
     sweeps = []
     for seeds in seed_sets:
         cell = {**data, "seeds": seeds}
-        sweeps += studies.paper_models(mode, deepcollide, fastron, default=mode == "paper", **cell)
-        if mode == "quick":
-            sweeps.append(studies.quick_composite(**cell))
+        sweeps += studies.cell_sweeps(
+            mode, deepcollide, fastron, default=mode == "paper", composite=mode == "quick", **cell
+        )
     return Study(
         name="dof",
         title="DoF scaling: 1-6 arms, 25 obstacles",

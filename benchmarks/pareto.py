@@ -56,9 +56,10 @@ def build(mode: Mode) -> Study:
         data = {"seeds": studies.PAPER_SEEDS, "train": [30_000], "test": 5_000}
         deepcollide, fastron = studies.DEEPCOLLIDE_GRID, studies.FASTRON_GRID
     # Quick runs put the compositional model where the others have our default one.
-    sweeps = studies.paper_models(mode, deepcollide, fastron, default=mode != "quick", **data)
-    if mode == "quick":
-        sweeps.append(studies.quick_composite(**data))
+    quick = mode == "quick"
+    sweeps = studies.cell_sweeps(
+        mode, deepcollide, fastron, default=not quick, composite=quick, **data
+    )
     return Study(
         name="pareto",
         title="Pareto fronts, 21 DoF (3 arms, 25 obstacles)",

@@ -45,7 +45,7 @@ def build(mode: Mode) -> Study:
         seed_sets = [[seed] for seed in studies.PAPER_SEEDS]
     sweeps = []
     for seeds in seed_sets:
-        sweeps += studies.paper_models(
+        sweeps += studies.cell_sweeps(
             mode, deepcollide, fastron, default=mode == "paper", seeds=seeds, **data
         )
     return Study(

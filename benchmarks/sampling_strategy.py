@@ -43,7 +43,7 @@ def build(mode: Mode) -> Study:
         data |= {"seeds": studies.PAPER_SEEDS, "train": [25_000], "test": 5_000}
         deepcollide = studies.DEEPCOLLIDE_GRID
         fastron = {"gamma": [1.0, 5.0, 10.0], "beta": [1.0, 500.0, 1000.0], **caps}
-    sweeps = studies.paper_models(mode, deepcollide, fastron, default=mode == "paper", **data)
+    sweeps = studies.cell_sweeps(mode, deepcollide, fastron, default=mode == "paper", **data)
     return Study(
         name="sampling_strategy",
         title="Training-set sampling, 3 far arms, 25 obstacles, uniform test set",

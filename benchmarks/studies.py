@@ -176,17 +176,19 @@ def default_model(**data: Any) -> NamedSweep:
     return NamedSweep(DEFAULT_SERIES, sweep_of(DEFAULT_MODEL_KIND, {}, **data))
 
 
-def paper_models(
+def cell_sweeps(
     mode: Mode,
     deepcollide: dict[str, list[Any]],
     fastron: dict[str, list[Any]],
     *,
     default: bool,
+    composite: bool = False,
     **data: Any,
 ) -> list[NamedSweep]:
-    """The paper's two models on one cell of `data`: DeepCollide on the paper's recipe
-    (`deepcollide_params`) and Fastron FK, then, with `default`, our default model on the
-    same rows (what the claims compare them with)."""
+    """The series of one cell of `data`: the paper's two models, DeepCollide on the paper's
+    recipe (`deepcollide_params`) and Fastron FK; then, with `default`, our default model on
+    the same rows (what the claims compare them with) and, with `composite`, the
+    compositional model at `QUICK_EPOCHS` (a quick run's stand-in for it)."""
     sweeps = [
         NamedSweep(
             "deepcollide", sweep_of("deepcollide", deepcollide_params(mode, deepcollide), **data)
@@ -195,14 +197,10 @@ def paper_models(
     ]
     if default:
         sweeps.append(default_model(**data))
+    if composite:
+        quick = {"epochs": [QUICK_EPOCHS]}
+        sweeps.append(NamedSweep("composite", sweep_of("deepcollide-composite", quick, **data)))
     return sweeps
-
-
-def quick_composite(**data: Any) -> NamedSweep:
-    """The compositional model at `QUICK_EPOCHS` on `data`: the extra series of quick runs."""
-    return NamedSweep(
-        "composite", sweep_of("deepcollide-composite", {"epochs": [QUICK_EPOCHS]}, **data)
-    )
 
 
 # Running -------------------------------------------------------------------------------------
