@@ -30,7 +30,7 @@ from schemathesis.specs.openapi.checks import (
 )
 from schemathesis.specs.openapi.schemas import OpenApiSchema
 
-from tests.fault.processes import ServiceProcess, service_on_copy
+from tests.fault.processes import ServiceProcess, StartService
 from tests.helpers import API_KEY, TinyModel, flushed_database, redis_url
 
 pytestmark = [pytest.mark.timeout(300), pytest.mark.slow]
@@ -55,9 +55,7 @@ length or that a URDF exists, so schema-valid requests can rightly be refused wi
 
 
 @pytest.fixture(scope="module")
-def server(
-    tiny_model: TinyModel, tmp_path_factory: pytest.TempPathFactory
-) -> Iterator[ServiceProcess]:
+def server(tiny_service: StartService) -> Iterator[ServiceProcess]:
     env = {
         "DEEPCOLLIDE_API_KEY": API_KEY,
         "DEEPCOLLIDE_REDIS_URL": redis_url("contract"),
@@ -65,11 +63,7 @@ def server(
         "DEEPCOLLIDE_MAX_QUEUED_JOBS": "2",
         "DEEPCOLLIDE_MAX_BODY_BYTES": str(256 * 1024),
     }
-    workdir = tmp_path_factory.mktemp("contract-fuzz")
-    with (
-        flushed_database(redis_url("contract")),
-        service_on_copy(tiny_model.root, workdir, env) as running,
-    ):
+    with flushed_database(redis_url("contract")), tiny_service("contract-fuzz", env) as running:
         yield running
 
 

@@ -23,9 +23,9 @@ from numpy.lib import format as npy_format
 from tests.fault.processes import (
     RawResponse,
     ServiceProcess,
+    StartService,
     chunked,
     raw_request,
-    service_on_copy,
 )
 from tests.helpers import (
     API_KEY,
@@ -46,17 +46,14 @@ NPY = b"Content-Type: application/x-npy"
 
 
 @pytest.fixture(scope="module")
-def server(
-    tiny_model: TinyModel, tmp_path_factory: pytest.TempPathFactory
-) -> Iterator[ServiceProcess]:
+def server(tiny_service: StartService) -> Iterator[ServiceProcess]:
     """The service as deployed: API key on, 1 MiB bodies, at most 1,024 configurations."""
     env = {
         "DEEPCOLLIDE_API_KEY": API_KEY,
         "DEEPCOLLIDE_MAX_BODY_BYTES": str(MiB),
         "DEEPCOLLIDE_MAX_BATCH_CONFIGURATIONS": str(MAX_BATCH),
     }
-    workdir = tmp_path_factory.mktemp("contract-inputs")
-    with service_on_copy(tiny_model.root, workdir, env) as running:
+    with tiny_service("contract-inputs", env) as running:
         yield running
 
 

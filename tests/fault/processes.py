@@ -17,7 +17,7 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -204,6 +204,11 @@ def service(
         yield running
     finally:
         running.terminate()
+
+
+StartService = Callable[[str, Mapping[str, str]], contextlib.AbstractContextManager[ServiceProcess]]
+"""`start(name, env)`: a running service in a new work dir `name`, with `env` as settings (the
+contract suites' `tiny_service` fixture)."""
 
 
 @contextlib.contextmanager
