@@ -18,10 +18,14 @@ Oracles, every edge checked at `EDGE_RESOLUTION` rad per joint (the points of
 - `coal`: exact on the same convex hulls and margin PyBullet collides, Coal's broadphase and
   GJK, the library's forward kinematics (once per edge), early exit;
 - `spheres`: the geometric `spheres` kind (precision.py's "spheres (margin 0)");
-- `model@0.5`, `model@safety` (the certified 0.995 level), `model+verify` (0.5, PyBullet
+- `model@0.5`, `model@safety` (the certified 0.995 level; a start or goal it calls colliding
+  is asked of PyBullet, `ModelEdges(exact_states=True)`), `model+verify` (0.5, PyBullet
   re-checks the model's uncertain band): the default model (`POST /scenes` without a `model`
   or `dataset` block: precision.py's "deepcollide-links, default dataset"), one
   `Predictor.check_segments` call per edge.
+
+A motion's start is a state the planner has checked: every oracle answers a motion on its
+other points, as OMPL's own discrete motion validator does (`EdgeChecker.motion_collision`).
 
 Every returned path is re-checked by PyBullet every `RECHECK_RESOLUTION` rad. Per oracle,
 planner and seed: queries solved, of PyBullet's solved, paths truly collision-free (of those
@@ -156,7 +160,9 @@ def oracles(
         "coal": lambda: CoalEdges(coal, EDGE_RESOLUTION),
         "spheres": lambda: ModelEdges(spheres, EDGE_RESOLUTION),
         "model@0.5": lambda: ModelEdges(links, EDGE_RESOLUTION),
-        "model@safety": lambda: ModelEdges(links, EDGE_RESOLUTION, safety=SAFETY),
+        "model@safety": lambda: ModelEdges(
+            links, EDGE_RESOLUTION, safety=SAFETY, exact_states=True
+        ),
         "model+verify": lambda: ModelEdges(links, EDGE_RESOLUTION, verify=True),
     }
 

@@ -97,7 +97,7 @@ class EdgeMotionValidator(ob.MotionValidator):
         start, end = vector(s1, dof), vector(s2, dof)
         self.motions += 1
         # Only a caller that wants the last valid state needs the earliest collision.
-        hit = self.checker.first_collision(start, end, earliest=last_valid is not None)
+        hit = self.checker.motion_collision(start, end, earliest=last_valid is not None)
         if hit is None:
             return True
         self.invalid += 1

@@ -21,8 +21,9 @@ from abc import ABC, abstractmethod
 
 import numpy as np
 
+from deepcollide_core.errors import InvalidInput
 from deepcollide_core.predictor import Predictor
-from deepcollide_core.segments import interpolate, points_needed
+from deepcollide_core.segments import interpolate, intervals, points_needed
 from deepcollide_core.simulation import CollisionWorld, Labels
 
 __all__ = [
@@ -67,6 +68,20 @@ class EdgeChecker(ABC):
         """Whether configuration `q` (dof,) is free: a zero-length edge."""
         return self.first_collision(q, q) is None
 
+    def motion_collision(
+        self, start: np.ndarray, end: np.ndarray, earliest: bool = True
+    ) -> float | None:
+        """`first_collision` of a planner's motion: the points after `start`, which the
+        planner has checked already (a state of its tree), as OMPL's own discrete motion
+        validator assumes; the fraction is along start → end. The points are those of the
+        whole edge: the edge from its second point to `end` has one interval fewer."""
+        steps = float(intervals(np.stack([start, end])[None], self.resolution)[0])
+        second = start + (end - start) / steps
+        hit = self.first_collision(second, end, earliest)
+        if hit is None:
+            return None
+        return (1 + hit * (steps - 1)) / steps
+
     def last_free_fraction(self, start: np.ndarray, end: np.ndarray, hit: float) -> float:
         """The checked point just before the first colliding one at fraction `hit` (0 when the
         start itself collides): OMPL's "last valid state" of a motion."""
@@ -78,7 +93,11 @@ class ModelEdges(EdgeChecker):
     """A stored model at one operating point; each edge (and state) one `check_segments` call.
 
     `safety` (a certified target TPR) is resolved here, so a level the model cannot certify is
-    refused before planning starts rather than at the planner's first question.
+    refused before planning starts rather than at the planner's first question. With
+    `exact_states`, a state the model calls colliding is asked of PyBullet (the scene's label
+    rule): a start or goal near an obstacle is never refused for the model's margin, while
+    motions stay the model's answers (OMPL asks a state's validity for its start and goal,
+    and motions for everything it explores).
     """
 
     def __init__(
@@ -89,13 +108,19 @@ class ModelEdges(EdgeChecker):
         threshold: float | None = None,
         safety: float | None = None,
         verify: bool = False,
+        exact_states: bool = False,
     ) -> None:
         super().__init__(predictor.lower, predictor.upper, resolution)
         predictor.threshold_for(safety, threshold)
+        if exact_states and predictor.scene is None:
+            raise InvalidInput(
+                f"model {predictor.model_id} has no scene for PyBullet to check states against"
+            )
         self.predictor = predictor
         self.threshold = threshold
         self.safety = safety
         self.verify = verify
+        self.exact_states = exact_states
 
     def first_collision(
         self, start: np.ndarray, end: np.ndarray, earliest: bool = True
@@ -111,6 +136,15 @@ class ModelEdges(EdgeChecker):
         self.configurations += answer.configurations
         self.verified += answer.verified
         return answer.first_collision[0]
+
+    def is_free(self, q: np.ndarray) -> bool:
+        if super().is_free(q):
+            return True
+        if not self.exact_states:
+            return False
+        self.configurations += 1
+        self.verified += 1
+        return not self.predictor.exact_labels(np.asarray(q, dtype=np.float32)[None])[0]
 
 
 class ExactEdges(EdgeChecker):

@@ -25,7 +25,7 @@ from deepcollide_core.planners import (
     vector,
 )
 from deepcollide_core.predictor import Predictor
-from deepcollide_core.segments import points_needed
+from deepcollide_core.segments import interpolate, intervals
 from deepcollide_core.simulation import CollisionWorld
 from tests.helpers import configurations, one_arm_scene
 
@@ -51,6 +51,14 @@ def edges(predictor: Predictor, seed: int = 0) -> np.ndarray:
     return np.stack([start, end], axis=1)
 
 
+def after_start(segments: np.ndarray, resolution: float) -> tuple[np.ndarray, np.ndarray]:
+    """(each edge from its second point on, its interval count): the points of a motion that
+    OMPL asks about (its start is a checked state)."""
+    steps = intervals(segments, resolution)
+    start, end = segments[:, 0], segments[:, 1]
+    return np.stack([start + (end - start) / steps[:, None], end], axis=1), steps
+
+
 @pytest.mark.parametrize("mode", sorted(MODES))
 def test_the_validators_answer_what_the_predictor_answers(
     tiny_predictor: Predictor, mode: str
@@ -59,7 +67,8 @@ def test_the_validators_answer_what_the_predictor_answers(
     checker = ModelEdges(tiny_predictor, **options)
     si = space_information(checker)
     segments = edges(tiny_predictor)
-    expected = tiny_predictor.check_segments(segments, checker.resolution, **options)
+    motions, _ = after_start(segments, checker.resolution)
+    expected = tiny_predictor.check_segments(motions, checker.resolution, **options)
     motion = [si.checkMotion(state(si, a), state(si, b)) for a, b in segments]
     np.testing.assert_array_equal(motion, expected.free)
     q = segments[:, 0].astype(np.float32)
@@ -81,7 +90,8 @@ def test_check_motion_tells_the_last_valid_state_before_the_first_collision(
     si = space_information(checker)
     validator = si.getMotionValidator()
     segments = edges(tiny_predictor, seed=1)
-    answer = tiny_predictor.check_segments(segments, checker.resolution, verify=True)
+    motions, intervals_of = after_start(segments, checker.resolution)
+    answer = tiny_predictor.check_segments(motions, checker.resolution, verify=True)
     blocked = [int(i) for i in np.flatnonzero(~answer.free)]
     assert len(blocked) >= 5 and len(set(answer.first_collision)) > 3
     for index in [*blocked, int(np.flatnonzero(answer.free)[0])]:
@@ -89,16 +99,54 @@ def test_check_motion_tells_the_last_valid_state_before_the_first_collision(
         last = LastValid(si.allocState(), fraction=-1.0)
         assert validator.checkMotion(state(si, a), state(si, b), last) == answer.free[index]
         assert validator.checkMotion(state(si, a), state(si, b)) == answer.free[index]
-        hit = answer.first_collision[index]
-        if hit is None:
+        found = answer.first_collision[index]
+        if found is None:
             assert last.fraction == -1.0  # a valid motion leaves it alone, as OMPL's does
             continue
-        steps = points_needed(segments[index][None], checker.resolution) - 1
-        assert last.fraction == pytest.approx(max(hit - 1 / steps, 0.0))
-        assert last.fraction < hit or hit == 0.0
+        steps = intervals_of[index]
+        hit = (1 + found * (steps - 1)) / steps  # along the whole edge: never its start
+        assert hit >= 1 / steps - 1e-12
+        assert last.fraction == pytest.approx(hit - 1 / steps, abs=1e-9)
         q = vector(last.state, checker.dof)
         np.testing.assert_allclose(q, a + last.fraction * (b - a), atol=1e-12)
-        assert checker.is_free(q) or hit == 0.0  # a checked point before the first collision
+        # a checked point before the first collision, or the motion's own start
+        assert checker.is_free(q) or last.fraction == pytest.approx(0.0, abs=1e-9)
+
+
+def test_a_motion_is_the_edge_without_its_start(tiny_predictor: Predictor) -> None:
+    """OMPL's motion validators assume the start valid: a motion is answered on the edge's
+    other points, the same points (PyBullet's first colliding one among them)."""
+    with CollisionWorld(one_arm_scene()) as world:
+        exact = PyBulletEdges(world)
+        segments = edges(tiny_predictor, seed=2)
+        starts_colliding = 0
+        for a, b in segments:
+            points = interpolate(np.stack([a, b])[None], exact.resolution)
+            labels = world.label(points.q).collision.astype(bool)
+            colliding = np.flatnonzero(labels[1:])
+            expected = None if not len(colliding) else float(points.fraction[1 + colliding[0]])
+            found = exact.motion_collision(a, b)
+            assert (found is None) == (expected is None)
+            if found is not None:
+                assert found == pytest.approx(expected, abs=1e-12)
+            starts_colliding += bool(labels[0])
+        assert starts_colliding > 0  # some edges start in collision: their start is not asked
+
+
+def test_exact_states_ask_pybullet_about_the_states_the_model_refuses(
+    tiny_predictor: Predictor,
+) -> None:
+    """The tiny model calls every state colliding; with `exact_states` a state's validity is
+    PyBullet's, and motions stay the model's (all colliding here)."""
+    checker = ModelEdges(tiny_predictor, exact_states=True)
+    si = space_information(checker)
+    q = configurations(tiny_predictor, 60, seed=3)
+    with CollisionWorld(one_arm_scene()) as world:
+        truth = world.label(q).collision.astype(bool)
+    assert truth.any() and not truth.all()
+    assert [si.isValid(state(si, row)) for row in q] == (~truth).tolist()
+    assert checker.verified == len(q)  # each refused by the model, asked of PyBullet
+    assert not si.checkMotion(state(si, q[~truth][0]), state(si, q[~truth][1]))
 
 
 def test_the_space_has_the_models_joint_limits_and_resolution(tiny_predictor: Predictor) -> None:
