@@ -19,13 +19,14 @@ Oracles, every edge checked at `EDGE_RESOLUTION` rad per joint (the points of
   GJK, the library's forward kinematics (once per edge), early exit;
 - `spheres`: the geometric `spheres` kind (precision.py's "spheres (margin 0)");
 - `model@0.5`, `model@safety` (the certified 0.995 level; a start or goal it calls colliding
-  is asked of PyBullet, `ModelEdges(exact_states=True)`), `model+verify` (0.5, PyBullet
+  is asked of PyBullet, `ModelEdges(exact_endpoints=True)`), `model+verify` (0.5, PyBullet
   re-checks the model's uncertain band): the default model (`POST /scenes` without a `model`
   or `dataset` block: precision.py's "deepcollide-links, default dataset"), one
   `Predictor.check_segments` call per edge.
 
 A motion's start is a state the planner has checked: every oracle answers a motion on its
-other points, as OMPL's own discrete motion validator does (`EdgeChecker.motion_collision`).
+other points, as OMPL's own discrete motion validator does, and a query's start and goal,
+once admitted, are trusted (`EdgeChecker.motion_collision`, `planners.plan`).
 
 Every returned path is re-checked by PyBullet every `RECHECK_RESOLUTION` rad. Per oracle,
 planner and seed: queries solved, of PyBullet's solved, paths truly collision-free (of those
@@ -132,6 +133,9 @@ class Timed(EdgeChecker):
     def is_free(self, q: np.ndarray) -> bool:
         return self.inner.is_free(q)
 
+    def endpoint_is_free(self, q: np.ndarray) -> bool:
+        return self.inner.endpoint_is_free(q)
+
 
 def model_requests(seed: int, quick: bool, arrangement: str) -> dict[str, TrainingRequest]:
     """The default model and the spheres checker of a seed's scene (the generator's
@@ -161,7 +165,7 @@ def oracles(
         "spheres": lambda: ModelEdges(spheres, EDGE_RESOLUTION),
         "model@0.5": lambda: ModelEdges(links, EDGE_RESOLUTION),
         "model@safety": lambda: ModelEdges(
-            links, EDGE_RESOLUTION, safety=SAFETY, exact_states=True
+            links, EDGE_RESOLUTION, safety=SAFETY, exact_endpoints=True
         ),
         "model+verify": lambda: ModelEdges(links, EDGE_RESOLUTION, verify=True),
     }

@@ -77,7 +77,8 @@ class EdgeStateValidityChecker(ob.StateValidityChecker):
 
     def isValid(self, value: ob.State) -> bool:
         self.states += 1
-        return self.checker.is_free(vector(value, self.checker.dof))
+        q = vector(value, self.checker.dof)
+        return self.checker.is_trusted(q) or self.checker.is_free(q)
 
 
 class EdgeMotionValidator(ob.MotionValidator):
@@ -165,10 +166,30 @@ def plan(
     (one pass at least). CPU time, not wall time: a checker that waits on others does not
     spend the budget, one that computes does (`math.inf`: no limit)."""
     began = time.process_time()
-    ends = {"start": state(si, start), "goal": state(si, goal)}
-    for name, end in ends.items():  # OMPL sleeps until its deadline on an invalid goal, and a
-        if not si.isValid(end):  # CPU-time deadline never comes while it sleeps: ask first
+    checker: EdgeChecker = si.getStateValidityChecker().checker
+    # OMPL sleeps until its deadline on an invalid goal, and a CPU-time deadline never comes
+    # while it sleeps: ask first. The endpoints admitted are trusted for this query.
+    for name, q in (("start", start), ("goal", goal)):
+        if not checker.endpoint_is_free(q):
             return PlanResult(None, f"Invalid {name}", time.process_time() - began)
+    checker.trust(start, goal)
+    try:
+        return _solve(si, start, goal, planner, budget, step, simplify, began)
+    finally:
+        checker.trust()
+
+
+def _solve(
+    si: ob.SpaceInformation,
+    start: np.ndarray,
+    goal: np.ndarray,
+    planner: str,
+    budget: float,
+    step: float,
+    simplify: bool,
+    began: float,
+) -> PlanResult:
+    ends = {"start": state(si, start), "goal": state(si, goal)}
     if planner == "AORRTC" and si.checkMotion(ends["start"], ends["goal"]):
         # AORRTC (ompl 2.0.1; ompl/ompl#1420) misbuilds the path of its first straight-edge
         # check as goal -> ... -> goal, simplifies it to length 0 and answers "Invalid goal"

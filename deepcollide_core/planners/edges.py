@@ -41,7 +41,11 @@ DEFAULT_RESOLUTION = 0.05
 
 
 class EdgeChecker(ABC):
-    """Answers for one scene's configurations inside its joint limits [`lower`, `upper`]."""
+    """Answers for one scene's configurations inside its joint limits [`lower`, `upper`].
+
+    A planner's query endpoints may be `trusted` (`plan` trusts the start and goal that
+    `endpoint_is_free` admits): a trusted state is free, and a motion does not ask about it.
+    """
 
     def __init__(self, lower: np.ndarray, upper: np.ndarray, resolution: float) -> None:
         if not resolution > 0:
@@ -51,6 +55,8 @@ class EdgeChecker(ABC):
         self.resolution = resolution
         self.configurations = 0
         self.verified = 0
+        self.trusted: set[bytes] = set()
+        """The trusted states, by their float64 bytes (OMPL copies states exactly)."""
 
     @property
     def dof(self) -> int:
@@ -68,19 +74,35 @@ class EdgeChecker(ABC):
         """Whether configuration `q` (dof,) is free: a zero-length edge."""
         return self.first_collision(q, q) is None
 
+    def endpoint_is_free(self, q: np.ndarray) -> bool:
+        """Whether a query's start or goal `q` is free (a checker may ask more of it than of
+        the states a planner explores)."""
+        return self.is_free(q)
+
+    def is_trusted(self, q: np.ndarray) -> bool:
+        return bool(self.trusted) and _key(q) in self.trusted
+
+    def trust(self, *states: np.ndarray) -> None:
+        """Trust exactly `states` (none: trust nothing)."""
+        self.trusted = {_key(q) for q in states}
+
     def motion_collision(
         self, start: np.ndarray, end: np.ndarray, earliest: bool = True
     ) -> float | None:
         """`first_collision` of a planner's motion: the points after `start`, which the
         planner has checked already (a state of its tree), as OMPL's own discrete motion
-        validator assumes; the fraction is along start → end. The points are those of the
-        whole edge: the edge from its second point to `end` has one interval fewer."""
-        steps = float(intervals(np.stack([start, end])[None], self.resolution)[0])
-        second = start + (end - start) / steps
-        hit = self.first_collision(second, end, earliest)
+        validator assumes, and without `end` when it is trusted; the fraction is along
+        start → end. The points are the whole edge's: its points a..b are the edge from the
+        a-th to the b-th, of b − a intervals."""
+        steps = float(intervals(np.array([(start, end)]), self.resolution)[0])
+        last = steps - 1 if self.is_trusted(end) else steps
+        if last < 1:
+            return None
+        step = (end - start) / steps
+        hit = self.first_collision(start + step, start + last * step, earliest)
         if hit is None:
             return None
-        return (1 + hit * (steps - 1)) / steps
+        return (1 + hit * (last - 1)) / steps
 
     def last_free_fraction(self, start: np.ndarray, end: np.ndarray, hit: float) -> float:
         """The checked point just before the first colliding one at fraction `hit` (0 when the
@@ -89,15 +111,19 @@ class EdgeChecker(ABC):
         return max(round(hit * steps) - 1, 0) / steps
 
 
+def _key(q: np.ndarray) -> bytes:
+    return np.asarray(q, dtype=np.float64).tobytes()
+
+
 class ModelEdges(EdgeChecker):
-    """A stored model at one operating point; each edge (and state) one `check_segments` call.
+    """A stored model at one operating point; each edge one `check_segments` call, each state
+    one `predict_proba` row decided as the edge's points are.
 
     `safety` (a certified target TPR) is resolved here, so a level the model cannot certify is
     refused before planning starts rather than at the planner's first question. With
-    `exact_states`, a state the model calls colliding is asked of PyBullet (the scene's label
-    rule): a start or goal near an obstacle is never refused for the model's margin, while
-    motions stay the model's answers (OMPL asks a state's validity for its start and goal,
-    and motions for everything it explores).
+    `exact_endpoints`, a query's start or goal that the model calls colliding is asked of
+    PyBullet (the scene's label rule): one near an obstacle is not refused for the model's
+    margin; every state and motion the planner explores stays the model's answer.
     """
 
     def __init__(
@@ -108,25 +134,25 @@ class ModelEdges(EdgeChecker):
         threshold: float | None = None,
         safety: float | None = None,
         verify: bool = False,
-        exact_states: bool = False,
+        exact_endpoints: bool = False,
     ) -> None:
         super().__init__(predictor.lower, predictor.upper, resolution)
         predictor.threshold_for(safety, threshold)
-        if exact_states and predictor.scene is None:
+        if exact_endpoints and predictor.scene is None:
             raise InvalidInput(
-                f"model {predictor.model_id} has no scene for PyBullet to check states against"
+                f"model {predictor.model_id} has no scene for PyBullet to check endpoints against"
             )
         self.predictor = predictor
         self.threshold = threshold
         self.safety = safety
         self.verify = verify
-        self.exact_states = exact_states
+        self.exact_endpoints = exact_endpoints
 
     def first_collision(
         self, start: np.ndarray, end: np.ndarray, earliest: bool = True
     ) -> float | None:
         answer = self.predictor.check_segments(
-            np.stack([start, end])[None],
+            np.array([(start, end)]),
             self.resolution,
             threshold=self.threshold,
             safety=self.safety,
@@ -138,9 +164,19 @@ class ModelEdges(EdgeChecker):
         return answer.first_collision[0]
 
     def is_free(self, q: np.ndarray) -> bool:
-        if super().is_free(q):
+        rows = np.asarray(q, dtype=np.float64)[None]
+        margined = self.safety is not None
+        probability = self.predictor.predict_proba(rows, margined=margined)
+        cut = self.predictor.threshold_for(self.safety, self.threshold)
+        answer = self.predictor.decide(rows.astype(np.float32), probability, cut, self.verify)
+        self.configurations += 1
+        self.verified += int(answer.verified.sum())
+        return not bool(answer.collision[0])
+
+    def endpoint_is_free(self, q: np.ndarray) -> bool:
+        if self.is_free(q):
             return True
-        if not self.exact_states:
+        if not self.exact_endpoints:
             return False
         self.configurations += 1
         self.verified += 1

@@ -1,7 +1,7 @@
 """The model's edge checks from a running DeepCollide service, for a planner in another process.
 
-Each edge (and state) is one `POST /predict/segments` with an `.npy` body (no JSON float
-parsing on either side) and the options as query parameters; the joint limits come from the
+Each edge is one `POST /predict/segments` and each state one `POST /predict`, with an `.npy`
+body (no JSON float parsing on either side) and the options as query parameters; the joint limits come from the
 model's manifest (`GET /models/{id}`). Only httpx is needed, so the planner's process does
 not load the model, torch's threads or PyBullet; its CPU time then excludes the server's.
 """
@@ -81,7 +81,7 @@ class RemoteEdges(EdgeChecker, Closing):
         self, start: np.ndarray, end: np.ndarray, earliest: bool = True
     ) -> float | None:
         buffer = io.BytesIO()
-        np.save(buffer, np.stack([start, end])[None].astype(np.float64), allow_pickle=False)
+        np.save(buffer, np.array([(start, end)], dtype=np.float64), allow_pickle=False)
         answer = self._call(
             "POST",
             "/predict/segments",
@@ -93,6 +93,22 @@ class RemoteEdges(EdgeChecker, Closing):
         self.verified += answer["verified"]
         first: float | None = answer["first_collision"][0]
         return first
+
+    def is_free(self, q: np.ndarray) -> bool:
+        """One `/predict` row, decided as the local `ModelEdges.is_free` decides it."""
+        buffer = io.BytesIO()
+        np.save(buffer, np.asarray(q, dtype=np.float64)[None], allow_pickle=False)
+        params = {k: v for k, v in self._params.items() if k != "resolution"}
+        answer = self._call(
+            "POST",
+            "/predict",
+            params=params,
+            content=buffer.getvalue(),
+            headers={"Content-Type": _NPY_MEDIA_TYPE},
+        )
+        self.configurations += 1
+        self.verified += answer["verified"]
+        return not answer["collision"][0]
 
     def close(self) -> None:
         if self._owns_http:

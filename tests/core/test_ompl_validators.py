@@ -79,7 +79,7 @@ def test_the_validators_answer_what_the_predictor_answers(
     np.testing.assert_array_equal(valid, ~answer.collision)
     validator = si.getMotionValidator()
     assert (validator.motions, validator.invalid) == (EDGES, int((~expected.free).sum()))
-    assert checker.configurations == expected.configurations + 2 * EDGES  # a state: 2 points
+    assert checker.configurations == expected.configurations + EDGES  # a state: one row
     assert (checker.verified > 0) == ("verify" in options)
 
 
@@ -133,20 +133,44 @@ def test_a_motion_is_the_edge_without_its_start(tiny_predictor: Predictor) -> No
         assert starts_colliding > 0  # some edges start in collision: their start is not asked
 
 
-def test_exact_states_ask_pybullet_about_the_states_the_model_refuses(
+def test_exact_endpoints_ask_pybullet_and_a_trusted_endpoint_is_not_asked_again(
     tiny_predictor: Predictor,
 ) -> None:
-    """The tiny model calls every state colliding; with `exact_states` a state's validity is
-    PyBullet's, and motions stay the model's (all colliding here)."""
-    checker = ModelEdges(tiny_predictor, exact_states=True)
+    """The tiny model calls every state colliding. With `exact_endpoints` a query's start or
+    goal is PyBullet's answer; a trusted one is valid and a motion skips it as its end, while
+    every other state stays the model's."""
+    checker = ModelEdges(tiny_predictor, exact_endpoints=True)
     si = space_information(checker)
     q = configurations(tiny_predictor, 60, seed=3)
     with CollisionWorld(one_arm_scene()) as world:
         truth = world.label(q).collision.astype(bool)
     assert truth.any() and not truth.all()
-    assert [si.isValid(state(si, row)) for row in q] == (~truth).tolist()
+    assert [checker.endpoint_is_free(row) for row in q] == (~truth).tolist()
     assert checker.verified == len(q)  # each refused by the model, asked of PyBullet
-    assert not si.checkMotion(state(si, q[~truth][0]), state(si, q[~truth][1]))
+    assert not any(si.isValid(state(si, row)) for row in q)  # explored states: the model's
+    start, goal = q[~truth][:2]
+    near = goal + (start - goal) * checker.resolution / np.abs(start - goal).max()  # 1 step
+    assert not si.checkMotion(state(si, near), state(si, goal))
+    checker.trust(start, goal)
+    assert si.isValid(state(si, start)) and si.isValid(state(si, goal))
+    assert si.checkMotion(state(si, near), state(si, goal))  # no point left to ask about
+    assert not si.checkMotion(state(si, start), state(si, goal))  # its middle: the model's
+    checker.trust()
+    assert not si.isValid(state(si, goal))
+
+
+def test_plan_trusts_the_endpoints_only_while_it_plans(tiny_predictor: Predictor) -> None:
+    checker = ModelEdges(tiny_predictor, exact_endpoints=True)
+    si = space_information(checker)
+    q = configurations(tiny_predictor, 60, seed=4)
+    with CollisionWorld(one_arm_scene()) as world:
+        free = q[~world.label(q).collision.astype(bool)]
+    result = plan(si, free[0], free[1], budget=0.5)
+    assert result.status != "Invalid start" and result.status != "Invalid goal"
+    assert result.path is None  # every explored state collides for the tiny model
+    assert not checker.trusted
+    plain = ModelEdges(tiny_predictor)
+    assert plan(space_information(plain), free[0], free[1], budget=0.5).status == "Invalid start"
 
 
 def test_the_space_has_the_models_joint_limits_and_resolution(tiny_predictor: Predictor) -> None:
