@@ -1,9 +1,10 @@
 """The model's edge checks from a running DeepCollide service, for a planner in another process.
 
-Each edge is one `POST /predict/segments` and each state one `POST /predict`, with an `.npy`
-body (no JSON float parsing on either side) and the options as query parameters; the joint limits come from the
-model's manifest (`GET /models/{id}`). Only httpx is needed, so the planner's process does
-not load the model, torch's threads or PyBullet; its CPU time then excludes the server's.
+Each edge is one `POST /predict/segments` and each state one `POST /predict`, with an
+`.npy` body (no JSON float parsing on either side) and the options as query parameters; the
+joint limits come from the model's manifest (`GET /models/{id}`). Only httpx is needed, so the
+planner's process does not load the model, torch's threads or PyBullet; its CPU time then
+excludes the server's.
 """
 
 from __future__ import annotations
