@@ -118,6 +118,9 @@ class Predictor:
         self._stale_certificate = isinstance(model.head, LinksHead) and (
             (manifest.evaluation.certification or {}).get("settling") != SETTLING_VERSION
         )
+        self._operating_points: dict[
+            tuple[float | None, float | None], tuple[float, float, tuple[str, ...] | None]
+        ] = {}
         self.module = self.inference_module(model, manifest, device)
         self.safety_module = self.module  # what the safety levels answer with: the model
         certified = Predictor.serving_dtype(manifest, device) == CERTIFIED_DTYPE
@@ -171,6 +174,25 @@ class Predictor:
         if safety is not None:
             self._refuse_stale_certificate(safety)
         return threshold_for(self.operating_points, safety, threshold, f"model {self.model_id}")
+
+    def _operating_point(
+        self, safety: float | None, threshold: float | None
+    ) -> tuple[float, float, tuple[str, ...] | None]:
+        """(threshold, the clearance it means, uncertified terms or None without a safety
+        level) of a request, worked out once per stored safety level (and the default): the
+        operating points never change, and a planner asks the same one for every edge. A raw
+        threshold is worked out each time (clients choose it, so storing it is unbounded);
+        refusals raise every time."""
+        key = (safety, threshold)
+        found = self._operating_points.get(key)
+        if found is None:
+            cut = self.threshold_for(safety, threshold)
+            terms = None if safety is None else tuple(self.uncertified_terms(safety))
+            clearance = clearance_of_probability(cut) if 0.0 < cut < 1.0 else math.nan
+            found = (cut, clearance, terms)
+            if threshold is None:
+                self._operating_points[key] = found
+        return found
 
     def _refuse_stale_certificate(self, safety: float) -> None:
         """`InvalidInput` when the safety levels are stale (`_stale_certificate`): a silently
@@ -285,19 +307,15 @@ class Predictor:
                 f"segments must have shape (m, 2, {self.dof}) with m >= 1, got {array.shape}"
             )
         self._check_limits(array)  # endpoints in limits ⇒ every point is
-        cut = self.threshold_for(safety, threshold)
-        uncertified = None if safety is None else self.uncertified_terms(safety)
+        cut, clearance, terms = self._operating_point(safety, threshold)
+        uncertified = None if terms is None else list(terms)
         module = self.safety_module if safety is not None else self.module
         if self.device == "cpu" and isinstance(module, FastLinks) and 0.0 < cut < 1.0:
             steps = edge_intervals(array, resolution, max_points)
             if steps is None:  # refused: `intervals_within` says why
                 steps = intervals_within(array, resolution, max_points)
             walk = module.walk_edges(
-                array,
-                steps,
-                clearance_of_probability(cut),
-                self._clearance_band() if verify else None,
-                earliest,
+                array, steps, clearance, self._clearance_band() if verify else None, earliest
             )
             if walk is not None:
                 return self._walked(array, steps, walk, cut, earliest, uncertified)

@@ -22,6 +22,7 @@ from abc import ABC, abstractmethod
 import numpy as np
 
 from deepcollide_core.errors import InvalidInput
+from deepcollide_core.linkedges import edge_intervals
 from deepcollide_core.predictor import Predictor
 from deepcollide_core.segments import interpolate, intervals, points_needed
 from deepcollide_core.simulation import CollisionWorld, Labels
@@ -94,7 +95,9 @@ class EdgeChecker(ABC):
         validator assumes, and without `end` when it is trusted; the fraction is along
         start → end. The points are the whole edge's: its points a..b are the edge from the
         a-th to the b-th, of b − a intervals."""
-        steps = float(intervals(np.array([(start, end)]), self.resolution)[0])
+        edge = np.array([(start, end)], dtype=np.float64)
+        counted = edge_intervals(edge, self.resolution, sys.maxsize)  # compiled, one call
+        steps = float(intervals(edge, self.resolution)[0] if counted is None else counted[0])
         last = steps - 1 if self.is_trusted(end) else steps
         if last < 1:
             return None

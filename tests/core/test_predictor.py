@@ -70,3 +70,29 @@ def test_verify_returns_pybullet_answers_inside_the_band(tiny_predictor: Predict
     outside = ~answer.verified
     assert np.array_equal(answer.collision[outside], probability[outside] >= 0.5)
     tiny_predictor.close()
+
+
+def test_segment_answers_carry_their_operating_point_and_raw_ones_are_not_stored(
+    tiny_predictor: Predictor,
+) -> None:
+    """`check_segments` works a stored level out once (a planner asks it for every edge): the
+    answer's threshold and uncertified terms are those of the request each time, a caller's
+    copy of the terms is its own, a raw threshold is never stored, a refusal always raises."""
+    segments = np.stack([configurations(tiny_predictor, 4, seed=8)] * 2, axis=1)
+    for _ in range(2):
+        for options in ({}, {"threshold": 0.54}, {"safety": 0.995}):
+            answer = tiny_predictor.check_segments(segments, **options)  # type: ignore[arg-type]
+            safety = options.get("safety")
+            assert answer.threshold == tiny_predictor.threshold_for(
+                safety, options.get("threshold")
+            )
+            expected = None if safety is None else tiny_predictor.uncertified_terms(0.995)
+            assert answer.uncertified_terms == expected
+            if answer.uncertified_terms is not None:
+                answer.uncertified_terms.append("a caller's own")
+    for threshold in np.linspace(0.2, 0.8, 50):
+        tiny_predictor.check_segments(segments, threshold=float(threshold))
+    assert len(tiny_predictor._operating_points) <= 2  # the default and the safety level
+    for _ in range(2):
+        with pytest.raises(InvalidInput, match="0.99999"):
+            tiny_predictor.check_segments(segments, safety=0.99999)
