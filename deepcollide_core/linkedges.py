@@ -67,8 +67,8 @@ def _intervals(segments: np.ndarray, resolution: float, max_points: int) -> np.n
 
 def edge_intervals(segments: np.ndarray, resolution: float, max_points: int) -> np.ndarray | None:
     """Intervals per edge (m,) int64 of finite edges (m, 2, dof), as `segments.intervals`
-    counts them, in one compiled call (numpy's ten small-array operations cost a one-edge
-    check a sixth of its time); None where `segments.intervals_within` would refuse them."""
+    counts them, in one compiled call instead of numpy's ten small-array operations; None
+    where `segments.intervals_within` would refuse them."""
     steps = _intervals(segments, float(resolution), int(max_points))
     return steps if len(steps) == len(segments) else None
 

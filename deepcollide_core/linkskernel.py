@@ -803,7 +803,7 @@ class CompiledModel:
     """A model's tables and networks as compiled calls take them: one numba container per
     calling thread holding (tables, networks, scratch workspace). A call then unboxes one
     object instead of ~60 arrays (~20 µs a call, a batch-1 call's whole budget) and allocates
-    no scratch (~2.5 µs); threads never share a workspace, so the split batches and the
+    no scratch; threads never share a workspace, so the split batches and the
     service's threads may call one model at once."""
 
     def __init__(self, tables: KernelTables, nets: KernelNets) -> None:
@@ -835,8 +835,7 @@ def _holder(t: KernelTables, nets: KernelNets) -> Any:
 @_jit
 def within(q: np.ndarray, low: np.ndarray, high: np.ndarray) -> bool:
     """Every entry of q (n, dof) a number in [low[j], high[j]] (NaN fails): a request's
-    limits check in one compiled call, where numpy's four small-array operations cost a
-    batch-1 call a quarter of its time."""
+    limits check in one compiled call instead of numpy's four small-array operations."""
     for i in range(q.shape[0]):
         for j in range(q.shape[1]):
             if not low[j] <= q[i, j] <= high[j]:

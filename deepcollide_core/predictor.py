@@ -74,8 +74,8 @@ def resolve_device(requested: str) -> str:
 
 
 def _within(rows: np.ndarray, low: np.ndarray, high: np.ndarray) -> bool:
-    """Every entry of rows (n, dof) in [low[j], high[j]] (NaN fails): compiled where numba is
-    (one call, a fifth of numpy's four small-array operations at batch 1), numpy otherwise."""
+    """Every entry of rows (n, dof) in [low[j], high[j]] (NaN fails): one compiled call where
+    numba is, numpy otherwise."""
     if linkskernel.available():
         return bool(linkskernel.within(rows, low, high))
     return bool(((rows >= low) & (rows <= high)).all())
@@ -348,7 +348,7 @@ class Predictor:
         """The answer of a compiled edge walk, PyBullet deciding its uncertain points (in the
         order walked, or by fraction with `earliest`), each edge stopping at its first exact
         collision."""
-        hit = walk.hit.copy() if len(walk.uncertain) else walk.hit
+        hit = walk.hit.copy()
         verified = 0
         for edge in np.unique(walk.uncertain[:, 0]) if len(walk.uncertain) else ():
             indices = walk.uncertain[walk.uncertain[:, 0] == edge, 1]

@@ -166,12 +166,15 @@ def plan(
     (one pass at least). CPU time, not wall time: a checker that waits on others does not
     spend the budget, one that computes does (`math.inf`: no limit)."""
     began = time.process_time()
-    checker: EdgeChecker = si.getStateValidityChecker().checker
+    # An `si` of `space_information` has an edge checker; any other is asked through OMPL.
+    checker: EdgeChecker | None = getattr(si.getStateValidityChecker(), "checker", None)
     # OMPL sleeps until its deadline on an invalid goal, and a CPU-time deadline never comes
     # while it sleeps: ask first. The endpoints admitted are trusted for this query.
     for name, q in (("start", start), ("goal", goal)):
-        if not checker.endpoint_is_free(q):
+        if not (checker.endpoint_is_free(q) if checker else si.isValid(state(si, q))):
             return PlanResult(None, f"Invalid {name}", time.process_time() - began)
+    if checker is None:
+        return _solve(si, start, goal, planner, budget, step, simplify, began)
     checker.trust(start, goal)
     try:
         return _solve(si, start, goal, planner, budget, step, simplify, began)

@@ -78,18 +78,18 @@ class RemoteEdges(EdgeChecker, Closing):
         answer: dict[str, Any] = response.json()
         return answer
 
+    def _post_npy(self, path: str, array: np.ndarray, params: dict[str, Any]) -> dict[str, Any]:
+        buffer = io.BytesIO()
+        np.save(buffer, np.asarray(array, dtype=np.float64), allow_pickle=False)
+        content = buffer.getvalue()
+        headers = {"Content-Type": _NPY_MEDIA_TYPE}
+        return self._call("POST", path, params=params, content=content, headers=headers)
+
     def first_collision(
         self, start: np.ndarray, end: np.ndarray, earliest: bool = True
     ) -> float | None:
-        buffer = io.BytesIO()
-        np.save(buffer, np.array([(start, end)], dtype=np.float64), allow_pickle=False)
-        answer = self._call(
-            "POST",
-            "/predict/segments",
-            params={**self._params, "earliest": earliest},
-            content=buffer.getvalue(),
-            headers={"Content-Type": _NPY_MEDIA_TYPE},
-        )
+        params = {**self._params, "earliest": earliest}
+        answer = self._post_npy("/predict/segments", np.array([(start, end)]), params)
         self.configurations += answer["configurations"]
         self.verified += answer["verified"]
         first: float | None = answer["first_collision"][0]
@@ -97,16 +97,8 @@ class RemoteEdges(EdgeChecker, Closing):
 
     def is_free(self, q: np.ndarray) -> bool:
         """One `/predict` row, decided as the local `ModelEdges.is_free` decides it."""
-        buffer = io.BytesIO()
-        np.save(buffer, np.asarray(q, dtype=np.float64)[None], allow_pickle=False)
         params = {k: v for k, v in self._params.items() if k != "resolution"}
-        answer = self._call(
-            "POST",
-            "/predict",
-            params=params,
-            content=buffer.getvalue(),
-            headers={"Content-Type": _NPY_MEDIA_TYPE},
-        )
+        answer = self._post_npy("/predict", np.asarray(q)[None], params)
         self.configurations += 1
         self.verified += answer["verified"]
         return not answer["collision"][0]

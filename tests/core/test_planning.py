@@ -13,6 +13,8 @@ if os.environ.get("CI") != "true":  # CI installs the extra (ompl, coal): there 
     pytest.importorskip("ompl")
     pytest.importorskip("coal")
 
+from ompl import base as ob
+
 from deepcollide_core.planners import (
     DEFAULT_RANGE,
     PLANNERS,
@@ -130,3 +132,25 @@ def test_dense_points_of_an_edge_are_the_segment_checks_points() -> None:
         assert len(points) == 21
         expected = interpolate(np.stack([start, end])[None], resolution).q
         np.testing.assert_allclose(points, expected, atol=1e-12)
+
+
+def test_plan_takes_any_space_information_asking_its_own_validity_checker() -> None:
+    """An `si` built without `space_information` plans through OMPL's own validators: the
+    endpoints are asked of its state validity checker (no edge checker to trust them)."""
+
+    class AboveZero(ob.StateValidityChecker):  # free iff the first joint is > -0.5
+        def isValid(self, value: ob.State) -> bool:
+            return bool(value[0] > -0.5)
+
+    space = ob.RealVectorStateSpace(2)
+    bounds = ob.RealVectorBounds(2)
+    bounds.setLow(-1.0)
+    bounds.setHigh(1.0)
+    space.setBounds(bounds)
+    si = ob.SpaceInformation(space)
+    si.setStateValidityChecker(AboveZero(si))
+    si.setup()
+    result = plan(si, np.array([0.0, -0.9]), np.array([0.9, 0.9]), budget=2.0)
+    assert result.path is not None and (result.path[:, 0] > -0.5).all(), result.status
+    refused = plan(si, np.array([-0.9, 0.0]), np.array([0.9, 0.9]), budget=2.0)
+    assert refused.status == "Invalid start" and refused.path is None
